@@ -1,0 +1,45 @@
+# SmartPretrain: `make install && make demo`, then `make test`.
+PYTHON ?= python3
+VENV   ?= .venv
+BIN    := $(VENV)/bin
+TORCH  := torch==2.13.0
+DEMO   ?= demo
+
+.PHONY: install test lint demo bench clean-demo help
+
+help:
+	@echo "make install   create $(VENV) (torch CPU wheel first, then the package with test extras and WOMD protos)"
+	@echo "make demo      generate a small native Argoverse 2 sample, convert it, validate and list the shards"
+	@echo "make test      run the test suite (pytest)"
+	@echo "make lint      ruff"
+	@echo "make bench     conversion and codec benchmarks (prints ratios; minutes)"
+
+install:
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install --quiet --upgrade pip
+	# torch first and pinned: anything that pulls plain `torch` later would otherwise fetch a multi-GB CUDA build
+	$(BIN)/pip install --quiet $(TORCH)
+	$(BIN)/pip install --quiet $(TORCH) -e ".[test]"
+	# Waymo Open Motion protos without TensorFlow (scenario_pb2 imports with protobuf 3.20-7.x)
+	$(BIN)/pip install --quiet --no-deps waymo-open-dataset-tf-2-12-0==1.6.7
+	$(BIN)/python -c "import torch, smartpretrain.schema, smartpretrain.convert; from waymo_open_dataset.protos import scenario_pb2; print('installed: torch', torch.__version__)"
+
+test:
+	$(BIN)/pytest -q
+
+lint:
+	$(BIN)/ruff check .
+
+demo:
+	$(BIN)/sp-convert sample argoverse2 --out $(DEMO)/native/argoverse2 --scenarios 48 --seed 0
+	$(BIN)/sp-convert sample argoverse2 --out $(DEMO)/native/argoverse2 --scenarios 8 --seed 1000 --split val
+	$(BIN)/sp-convert argoverse2 $(DEMO)/native/argoverse2 --out $(DEMO)/shards --shard-size 16 --workers 2
+	$(BIN)/sp-shards validate $(DEMO)/shards
+	$(BIN)/sp-shards ls $(DEMO)/shards
+
+bench:
+	$(BIN)/python bench/convert_av2.py
+	$(BIN)/python bench/codec.py
+
+clean-demo:
+	rm -rf $(DEMO)

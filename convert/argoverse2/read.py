@@ -1,0 +1,288 @@
+"""Argoverse 2 motion-forecasting scenario (parquet + log map json) -> schema v1 Scenario.
+
+Reads the parquet with pyarrow and the json directly (measured several times faster than av2's pandas-based
+loaders, which the tests use as the reference). Accepts both parquet layouts (16 columns, and 18 with map_id and
+slice_id). The current step is the last `observed` step and the native length is the parquet's num_timestamps
+(only the observed steps in the test split), so nothing here hard-codes 50/110.
+"""
+
+from __future__ import annotations
+
+from operator import itemgetter
+from pathlib import Path
+
+import numpy as np
+import orjson
+import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.parquet as pq
+
+from ...schema import (
+    SCHEMA_VERSION,
+    AgentType,
+    EdgeType,
+    FieldSource,
+    LaneType,
+    MarkType,
+    PolylineType,
+    Scenario,
+    TrackCategory,
+)
+from ..config import ConvertConfig
+from ..errors import SkipScenario
+from ..map_builder import MapBuilder
+from ..tracks import TrackStats, select_tracks
+
+DATASET = "argoverse2"
+NATIVE_DT_S = 0.1  # AV2 is recorded at 10 Hz; a scenario whose timestamps say otherwise is skipped
+DT_TOLERANCE = 1e-3
+EGO_TRACK_ID = "AV"
+REQUIRED_COLUMNS = ("observed", "track_id", "object_type", "object_category", "timestep", "position_x",
+                    "position_y", "heading", "velocity_x", "velocity_y", "scenario_id", "start_timestamp",
+                    "end_timestamp", "num_timestamps", "focal_track_id", "city")
+OPTIONAL_COLUMNS = ("map_id", "slice_id")
+_AGENT_TYPES = {t.name.lower(): t for t in AgentType}
+
+
+def scenario_files(scenario_dir: Path) -> tuple[Path, Path]:
+    """The two native files of one scenario folder `<id>/` (named after the folder's id)."""
+    sid = scenario_dir.name
+    return scenario_dir / f"scenario_{sid}.parquet", scenario_dir / f"log_map_archive_{sid}.json"
+
+
+def _read_table(path: Path) -> pa.Table:
+    if not path.is_file():
+        raise SkipScenario("missing parquet", str(path))
+    try:
+        table = pq.ParquetFile(path).read(use_threads=False)  # ~2x faster than read_table's dataset path
+    except Exception as exc:  # pyarrow raises ArrowInvalid, OSError, ... for damaged files
+        raise SkipScenario("corrupt parquet", f"{path}: {exc}") from exc
+    missing = [c for c in REQUIRED_COLUMNS if c not in table.column_names]
+    if missing:
+        raise SkipScenario("parquet missing columns", f"{path}: {', '.join(missing)}")
+    if table.num_rows == 0:
+        raise SkipScenario("empty scenario", f"{path} has no rows")
+    return table
+
+
+def _read_map_json(path: Path) -> dict:
+    if not path.is_file():
+        raise SkipScenario("missing map json", str(path))
+    try:
+        data = orjson.loads(path.read_bytes())
+        for key in ("lane_segments", "drivable_areas"):
+            if not isinstance(data[key], dict):
+                raise TypeError(f"{key} is not an object")
+    except Exception as exc:
+        raise SkipScenario("malformed map json", f"{path}: {type(exc).__name__}: {exc}") from exc
+    return data
+
+
+def _scalar(table: pa.Table, name: str):  # noqa: ANN202 - any scalar type
+    return table.column(name)[0].as_py()
+
+
+_XYZ = itemgetter("x", "y", "z")
+
+
+def _stack_points(path: Path, polylines: list[tuple[str, list]]) -> list[np.ndarray]:
+    """All polylines' point dicts -> float64 arrays with one numpy conversion (the json's hot loop)."""
+    counts = [len(points) for _, points in polylines]
+    for (what, _), count in zip(polylines, counts):
+        if count == 0:
+            raise SkipScenario("malformed map json", f"{path}: {what} has no points")
+    flat = np.array([_XYZ(p) for _, points in polylines for p in points], dtype=np.float64).reshape(-1, 3)
+    if not np.isfinite(flat).all():
+        row = int(np.flatnonzero(~np.isfinite(flat).all(axis=1))[0])
+        what = polylines[int(np.searchsorted(np.cumsum(counts), row, side="right"))][0]
+        raise SkipScenario("malformed map json", f"{path}: {what} has non-finite coordinates")
+    return np.split(flat, np.cumsum(counts)[:-1])
+
+
+def build_map(data: dict, path: Path, origin: np.ndarray, config: ConvertConfig) -> dict[str, np.ndarray]:
+    """Lanes (centerline + both boundaries), crossings, drivable areas, with links by polyline index."""
+    builder = MapBuilder()
+    lanes = list(data["lane_segments"].values())
+    crossings = list(data.get("pedestrian_crossings", {}).values())
+    areas = list(data["drivable_areas"].values())
+    try:
+        polylines: list[tuple[str, list]] = []
+        for lane in lanes:
+            polylines += [(f"lane {lane['id']} {key}", lane[key])
+                          for key in ("centerline", "left_lane_boundary", "right_lane_boundary")]
+        for crossing in crossings:
+            polylines += [(f"crossing {crossing['id']} {key}", crossing[key]) for key in ("edge1", "edge2")]
+        polylines += [(f"drivable area {area['id']}", area["area_boundary"]) for area in areas]
+        arrays = iter(_stack_points(path, polylines))
+
+        centerline_of: dict[int, int] = {}
+        for lane in lanes:
+            lane_id = int(lane["id"])
+            centerline_of[lane_id] = builder.add(
+                next(arrays), PolylineType.LANE_CENTERLINE, lane_id, lane_type=LaneType[lane["lane_type"]],
+                is_intersection=bool(lane["is_intersection"]))
+            for side, relation in (("left", EdgeType.LEFT_BOUNDARY), ("right", EdgeType.RIGHT_BOUNDARY)):
+                boundary = builder.add(next(arrays), PolylineType.LANE_BOUNDARY, lane_id,
+                                       mark_type=MarkType[lane[f"{side}_lane_mark_type"]])
+                builder.link(centerline_of[lane_id], relation, boundary)
+        for lane in lanes:
+            src = centerline_of[int(lane["id"])]
+            targets = [(EdgeType.PREDECESSOR, t) for t in lane["predecessors"]]
+            targets += [(EdgeType.SUCCESSOR, t) for t in lane["successors"]]
+            for relation, key in ((EdgeType.LEFT_NEIGHBOR, "left_neighbor_id"),
+                                  (EdgeType.RIGHT_NEIGHBOR, "right_neighbor_id")):
+                if lane.get(key) is not None:
+                    targets.append((relation, lane[key]))
+            for relation, target in targets:
+                if int(target) in centerline_of:
+                    builder.link(src, relation, centerline_of[int(target)])
+                else:
+                    builder.link_external(src, relation, int(target))
+        for crossing in crossings:
+            edge1, edge2 = next(arrays), next(arrays)
+            # Closed outline: edge1 forward, edge2 backward, back to the start.
+            builder.add(np.concatenate([edge1, edge2[::-1], edge1[:1]]), PolylineType.CROSSWALK,
+                        int(crossing["id"]))
+        for area in areas:
+            outline = next(arrays)
+            if not np.array_equal(outline[0], outline[-1]):
+                outline = np.concatenate([outline, outline[:1]])
+            builder.add(outline, PolylineType.DRIVABLE_AREA, int(area["id"]))
+    except SkipScenario:
+        raise
+    except (KeyError, TypeError, ValueError, AttributeError) as exc:
+        raise SkipScenario("malformed map json", f"{path}: {type(exc).__name__}: {exc}") from exc
+    return builder.build(origin, config.map_spacing_m, config.map_tolerance_m)
+
+
+def read_scenario(scenario_dir: Path, split: str, config: ConvertConfig) -> tuple[Scenario, TrackStats]:
+    """Convert one scenario folder; raises SkipScenario with a reason for anything unusable."""
+    parquet_path, map_path = scenario_files(scenario_dir)
+    table = _read_table(parquet_path)
+    map_data = _read_map_json(map_path)
+
+    scenario_id = str(_scalar(table, "scenario_id"))
+    num_timestamps = int(_scalar(table, "num_timestamps"))
+    start_ns, end_ns = float(_scalar(table, "start_timestamp")), float(_scalar(table, "end_timestamp"))
+    if num_timestamps < 2:
+        raise SkipScenario("too few timestamps", f"{parquet_path}: num_timestamps={num_timestamps}")
+    dt = (end_ns - start_ns) / (num_timestamps - 1) / 1e9
+    if abs(dt - NATIVE_DT_S) > DT_TOLERANCE * NATIVE_DT_S:
+        raise SkipScenario("timestamps not 10 Hz", f"{parquet_path}: scenario {scenario_id} has dt={dt:.6f} s")
+
+    track_codes = pc.dictionary_encode(table.column("track_id")).combine_chunks()
+    track_ids = track_codes.dictionary.to_pylist()
+    row_track = track_codes.indices.to_numpy()
+    step = table.column("timestep").to_numpy()
+    observed = table.column("observed").to_numpy(zero_copy_only=False)
+    columns = {c: table.column(c).to_numpy() for c in ("position_x", "position_y", "heading", "velocity_x",
+                                                        "velocity_y")}
+    bad = ~np.isfinite(np.stack(list(columns.values()), axis=1)).all(axis=1)
+    if bad.any():
+        row = int(np.flatnonzero(bad)[0])
+        raise SkipScenario("non-finite values", f"{parquet_path}: scenario {scenario_id}, track "
+                           f"{track_ids[row_track[row]]}, step {int(step[row])} (and {int(bad.sum()) - 1} more)")
+    if step.min() < 0 or step.max() >= num_timestamps:
+        raise SkipScenario("timestep out of range", f"{parquet_path}: steps {step.min()}..{step.max()} "
+                           f"with num_timestamps={num_timestamps}")
+    if not observed.any():
+        raise SkipScenario("no observed steps", str(parquet_path))
+    current_step = int(step[observed].max())
+    num_native = num_timestamps if (~observed).any() else current_step + 1
+    if num_native > config.horizon:
+        raise SkipScenario("longer than horizon", f"{parquet_path}: {num_native} steps > --horizon {config.horizon}")
+
+    num_tracks = len(track_ids)
+    flat = row_track.astype(np.int64) * num_native + step
+    if len(np.unique(flat)) != len(flat):
+        raise SkipScenario("duplicate states", f"{parquet_path}: a track has two rows for one timestep")
+    valid = np.zeros(num_tracks * num_native, dtype=bool)
+    valid[flat] = True
+    valid = valid.reshape(num_tracks, num_native)
+
+    focal_id = str(_scalar(table, "focal_track_id"))
+    if focal_id not in track_ids:
+        raise SkipScenario("focal track missing", f"{parquet_path}: focal_track_id {focal_id} not among tracks")
+    focal = track_ids.index(focal_id)
+    is_focal = np.zeros(num_tracks, dtype=bool)
+    is_focal[focal] = True
+    is_ego = np.array([t == EGO_TRACK_ID for t in track_ids])
+    keep, stats = select_tracks(valid, is_focal | is_ego, config.track_filter)
+
+    # Per-track attributes from each track's first row.
+    first_row = np.full(num_tracks, len(row_track), dtype=np.int64)
+    np.minimum.at(first_row, row_track, np.arange(len(row_track)))
+    type_names = table.column("object_type").take(pa.array(first_row)).to_pylist()
+    try:
+        agent_type = np.array([_AGENT_TYPES[t] for t in type_names], dtype=np.uint8)
+    except KeyError as exc:
+        raise SkipScenario("unknown object_type", f"{parquet_path}: {exc}") from exc
+    category = table.column("object_category").to_numpy()[first_row]
+    if category.min() < 0 or category.max() > max(TrackCategory):
+        raise SkipScenario("unknown object_category", f"{parquet_path}: {sorted(set(category.tolist()))}")
+
+    focal_rows = (row_track == focal) & (step == current_step)
+    if not focal_rows.any():
+        raise SkipScenario("focal track not observed at the current step", str(parquet_path))
+    r = int(np.flatnonzero(focal_rows)[0])
+    origin = np.array([columns["position_x"][r], columns["position_y"][r], 0.0])
+
+    # Dense [A, T] arrays for the kept tracks; padded steps stay zero.
+    new_index = np.cumsum(keep) - 1
+    rows = keep[row_track]
+    a, t = new_index[row_track[rows]], step[rows]
+    num_kept, horizon = int(keep.sum()), config.horizon
+    position = np.zeros((num_kept, horizon, 3), dtype=np.float32)
+    position[a, t, 0] = columns["position_x"][rows] - origin[0]
+    position[a, t, 1] = columns["position_y"][rows] - origin[1]
+    heading = np.zeros((num_kept, horizon), dtype=np.float32)
+    heading[a, t] = np.mod(columns["heading"][rows] + np.pi, 2 * np.pi) - np.pi
+    velocity = np.zeros((num_kept, horizon, 2), dtype=np.float32)
+    velocity[a, t, 0] = columns["velocity_x"][rows]
+    velocity[a, t, 1] = columns["velocity_y"][rows]
+    valid_out = np.zeros((num_kept, horizon), dtype=bool)
+    valid_out[a, t] = True
+
+    map_arrays = build_map(map_data, map_path, origin, config)
+    attributes = {"focal_track_id": focal_id, "parquet_columns": str(table.num_columns)}
+    map_id = ""
+    if "map_id" in table.column_names:
+        map_id = str(_scalar(table, "map_id"))
+    if "slice_id" in table.column_names:
+        attributes["slice_id"] = str(_scalar(table, "slice_id"))
+
+    scenario = Scenario(
+        schema_version=SCHEMA_VERSION,
+        dataset=DATASET,
+        source_version="av2-motion-forecasting",
+        split=split,
+        scenario_id=scenario_id,
+        city=str(_scalar(table, "city")),
+        map_id=map_id,
+        dt=NATIVE_DT_S,
+        num_native_steps=num_native,
+        current_step=current_step,
+        horizon=horizon,
+        start_timestamp_ns=int(round(start_ns)),
+        origin=origin,
+        map_spacing_m=config.map_spacing_m,
+        track_filter=config.track_filter,
+        field_sources={"position_z": FieldSource.ABSENT, "heading": FieldSource.SOURCE,
+                       "velocity": FieldSource.SOURCE, "size": FieldSource.ABSENT},
+        converter=config.converter_meta(),
+        source_attributes=attributes,
+        track_id=[track_ids[i] for i in np.flatnonzero(keep)],
+        agent_type=agent_type[keep],
+        category=category[keep].astype(np.uint8),
+        is_ego=is_ego[keep],
+        is_focal=is_focal[keep],
+        is_interest=np.zeros(num_kept, dtype=bool),
+        difficulty=np.zeros(num_kept, dtype=np.uint8),
+        position=position,
+        heading=heading,
+        velocity=velocity,
+        size=np.zeros((num_kept, horizon, 3), dtype=np.float32),
+        valid=valid_out,
+        **map_arrays,
+    )
+    return scenario, stats

@@ -1,0 +1,105 @@
+"""Scenario <-> bytes: a msgpack envelope of metadata plus one separately compressed buffer per array.
+
+Per-array compression lets a reader in any language decode one field without touching the others, and lets the
+byte-shuffle filter see each array's own element size. msgpack carries no code (unlike pickle), so reading a shard
+never executes anything.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import msgpack
+import numpy as np
+
+from .scenario import ARRAY_FIELDS, META_FIELDS, SCHEMA_VERSION, Scenario
+from .versioning import check_compatible
+
+FORMAT_NAME = "smartpretrain.scenario"
+DEFAULT_CODEC = "blosc2-zstd"
+CODECS = ("blosc2-zstd", "zstd", "none")
+
+
+class DecodeError(ValueError):
+    """A sample's bytes are not a valid schema record."""
+
+
+def _compress(data: bytes, codec: str, typesize: int) -> bytes:
+    if codec == "none":
+        return data
+    if codec == "zstd":
+        import zstandard
+
+        return zstandard.ZstdCompressor(level=3).compress(data)
+    if codec == "blosc2-zstd":
+        import blosc2
+
+        return blosc2.compress(data, typesize=typesize, clevel=1, filter=blosc2.Filter.SHUFFLE,
+                               codec=blosc2.Codec.ZSTD)
+    raise ValueError(f"unknown codec {codec!r}; known: {', '.join(CODECS)}")
+
+
+def _decompress(data: bytes, codec: str) -> bytes:
+    if codec == "none":
+        return data
+    if codec == "zstd":
+        import zstandard
+
+        return zstandard.ZstdDecompressor().decompress(data)
+    if codec == "blosc2-zstd":
+        import blosc2
+
+        return blosc2.decompress(data)
+    raise DecodeError(f"unknown codec {codec!r}; known: {', '.join(CODECS)}")
+
+
+def encode(scenario: Scenario, codec: str = DEFAULT_CODEC) -> bytes:
+    """Serialize a scenario. Arrays are stored little-endian, C order, in the dtype ARRAY_FIELDS names."""
+    arrays: dict[str, Any] = {}
+    for name, (dtype, _shape) in ARRAY_FIELDS.items():
+        value = np.ascontiguousarray(getattr(scenario, name), dtype=np.dtype(dtype).newbyteorder("<"))
+        arrays[name] = {
+            "dtype": value.dtype.str,
+            "shape": list(value.shape),
+            "data": _compress(value.tobytes(), codec, value.dtype.itemsize),
+        }
+    envelope = {
+        "format": FORMAT_NAME,
+        "schema_version": scenario.schema_version,
+        "codec": codec,
+        "meta": scenario.meta(),
+        "track_id": list(scenario.track_id),
+        "arrays": arrays,
+    }
+    return msgpack.packb(envelope, use_bin_type=True)
+
+
+def decode(data: bytes) -> Scenario:
+    """Parse bytes written by `encode`; refuses another major schema version."""
+    try:
+        envelope = msgpack.unpackb(data, raw=False, strict_map_key=True)
+    except Exception as exc:  # msgpack raises several unrelated types
+        raise DecodeError(f"not a msgpack record: {exc}") from exc
+    if not isinstance(envelope, dict) or envelope.get("format") != FORMAT_NAME:
+        raise DecodeError(f"not a {FORMAT_NAME} record")
+    version = str(envelope.get("schema_version"))
+    check_compatible(version, SCHEMA_VERSION)
+    codec = envelope["codec"]
+    meta = envelope["meta"]
+    kwargs: dict[str, Any] = {name: meta[name] for name in META_FIELDS if name in meta}
+    kwargs["schema_version"] = version  # the envelope's version is authoritative
+    kwargs["origin"] = np.asarray(meta["origin"], dtype=np.float64)
+    kwargs["track_id"] = list(envelope["track_id"])
+    for name, (dtype, _shape) in ARRAY_FIELDS.items():
+        entry = envelope["arrays"].get(name)
+        if entry is None:  # a field added in a later minor version that this record predates
+            continue
+        try:
+            raw = _decompress(entry["data"], codec)
+            kwargs[name] = np.frombuffer(raw, dtype=np.dtype(entry["dtype"])).reshape(entry["shape"]).astype(
+                dtype, copy=False)
+        except DecodeError:
+            raise
+        except Exception as exc:
+            raise DecodeError(f"array {name!r} is corrupt: {exc}") from exc
+    return Scenario(**kwargs)

@@ -1,0 +1,78 @@
+"""Read local shard sets: verify each shard against its manifest and yield its scenarios."""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import tarfile
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+from .codec import DecodeError, decode
+from .manifest import MEMBER_SUFFIX, ManifestError, find_manifests, load_manifest
+from .scenario import Scenario
+
+
+class ShardError(ValueError):
+    """A shard does not match its manifest, or one of its samples cannot be decoded."""
+
+
+@dataclass(frozen=True)
+class Sample:
+    shard: Path
+    key: str
+    scenario: Scenario
+
+
+def read_shard_bytes(path: Path, entry: dict, verify: bool = True) -> bytes:
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError as exc:
+        raise ShardError(f"{path}: listed in the manifest but missing") from exc
+    if verify:
+        if len(data) != entry["bytes"]:
+            raise ShardError(f"{path}: {len(data)} bytes, manifest says {entry['bytes']} (truncated or replaced?)")
+        digest = hashlib.sha256(data).hexdigest()
+        if digest != entry["sha256"]:
+            raise ShardError(f"{path}: sha256 {digest} does not match the manifest's {entry['sha256']}")
+    return data
+
+
+def iter_shard(path: Path, data: bytes) -> Iterator[tuple[str, bytes]]:
+    """(key, sample bytes) for each scenario member of a tar shard, in stored order."""
+    try:
+        with tarfile.open(fileobj=io.BytesIO(data), mode="r:") as tar:
+            for member in tar:
+                if member.isfile() and member.name.endswith(MEMBER_SUFFIX):
+                    handle = tar.extractfile(member)
+                    assert handle is not None
+                    yield member.name[: -len(MEMBER_SUFFIX)], handle.read()
+    except tarfile.TarError as exc:
+        raise ShardError(f"{path}: not a readable tar ({exc})") from exc
+
+
+def iter_manifest(manifest_path: Path, verify: bool = True) -> Iterator[Sample]:
+    manifest = load_manifest(manifest_path)
+    root = Path(manifest_path).parent
+    for entry in manifest["shards"]:
+        shard = root / entry["path"]
+        count = 0
+        for key, blob in iter_shard(shard, read_shard_bytes(shard, entry, verify)):
+            try:
+                scenario = decode(blob)
+            except DecodeError as exc:
+                raise ShardError(f"{shard}: sample {key}: {exc}") from exc
+            count += 1
+            yield Sample(shard, key, scenario)
+        if verify and count != entry["count"]:
+            raise ShardError(f"{shard}: {count} samples, manifest says {entry['count']}")
+
+
+def iter_scenarios(path: Path, verify: bool = True) -> Iterator[Sample]:
+    """Every scenario under a manifest, shard-set folder or folder of shard sets."""
+    manifests = find_manifests(Path(path))
+    if not manifests:
+        raise ManifestError(f"no shard sets under {path}")
+    for manifest in manifests:
+        yield from iter_manifest(manifest, verify)

@@ -1,0 +1,171 @@
+"""Checks that a Scenario obeys schema v1, so a consumer can rely on the invariants without re-checking them."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .enums import (
+    AgentType,
+    EdgeType,
+    FieldSource,
+    LaneType,
+    MarkType,
+    PolylineType,
+    RoadEdgeType,
+    SignalState,
+    TrackCategory,
+    TurnDirection,
+)
+from .scenario import ARRAY_FIELDS, PROVENANCE_FIELDS, SCHEMA_VERSION, Scenario
+from .versioning import SchemaVersionError, check_compatible
+
+TRACK_FILTERS = ("complete", "all")
+# Float32 coordinates of a few km keep ~1e-4 m; the spacing check allows that plus a relative slack.
+SPACING_ABS_TOL_M = 2e-3
+SPACING_REL_TOL = 1e-3
+HEADING_TOL_RAD = 1e-5
+
+_ENUM_FIELDS = {
+    "agent_type": AgentType,
+    "category": TrackCategory,
+    "polyline_type": PolylineType,
+    "lane_type": LaneType,
+    "mark_type": MarkType,
+    "road_edge_type": RoadEdgeType,
+    "turn_direction": TurnDirection,
+    "edge_type": EdgeType,
+    "external_edge_type": EdgeType,
+    "signal_state": SignalState,
+}
+
+
+class ValidationError(ValueError):
+    """The scenario breaks one or more schema invariants; `problems` lists them all."""
+
+    def __init__(self, scenario_id: str, problems: list[str]) -> None:
+        self.scenario_id = scenario_id
+        self.problems = problems
+        super().__init__(f"scenario {scenario_id!r} is invalid: " + "; ".join(problems))
+
+
+def _sizes(s: Scenario) -> dict[str, int]:
+    num_polylines = int(s.polyline_offsets.shape[0]) - 1 if s.polyline_offsets.ndim == 1 else -1
+    return {
+        "A": len(s.track_id),
+        "T": int(s.horizon),
+        "M": num_polylines,
+        "M+1": num_polylines + 1,
+        "P": int(s.map_points.shape[0]) if s.map_points.ndim else -1,
+        "E": int(s.edge_index.shape[0]) if s.edge_index.ndim else -1,
+        "X": int(s.external_edge_src.shape[0]) if s.external_edge_src.ndim else -1,
+        "S": int(s.signal_lane.shape[0]) if s.signal_lane.ndim else -1,
+    }
+
+
+def _check_metadata(s: Scenario, problems: list[str]) -> None:
+    try:
+        check_compatible(s.schema_version, SCHEMA_VERSION)
+    except SchemaVersionError as exc:
+        problems.append(str(exc))
+    if not s.dataset or not s.split or not s.scenario_id:
+        problems.append("dataset, split and scenario_id must be non-empty")
+    if not s.dt > 0:
+        problems.append(f"dt must be > 0, got {s.dt}")
+    if not 0 <= s.current_step < s.num_native_steps <= s.horizon:
+        problems.append(
+            f"need 0 <= current_step < num_native_steps <= horizon, got {s.current_step}, "
+            f"{s.num_native_steps}, {s.horizon}"
+        )
+    origin = np.asarray(s.origin)
+    if origin.shape != (3,) or origin.dtype != np.float64 or not np.isfinite(origin).all():
+        problems.append(f"origin must be 3 finite float64, got {origin.dtype} {origin.shape}")
+    if not s.map_spacing_m > 0:
+        problems.append(f"map_spacing_m must be > 0, got {s.map_spacing_m}")
+    if s.track_filter not in TRACK_FILTERS:
+        problems.append(f"track_filter must be one of {TRACK_FILTERS}, got {s.track_filter!r}")
+    if set(s.field_sources) != set(PROVENANCE_FIELDS):
+        problems.append(f"field_sources must name exactly {PROVENANCE_FIELDS}, got {sorted(s.field_sources)}")
+    elif not all(v in iter(FieldSource) for v in s.field_sources.values()):
+        problems.append(f"field_sources has unknown values {s.field_sources}")
+
+
+def _check_shapes(s: Scenario, problems: list[str]) -> bool:
+    sizes = _sizes(s)
+    ok = True
+    for name, (dtype, shape) in ARRAY_FIELDS.items():
+        value = getattr(s, name)
+        want = tuple(sizes[d] if isinstance(d, str) else d for d in shape)
+        if not isinstance(value, np.ndarray) or value.dtype != np.dtype(dtype) or value.shape != want:
+            got = (value.dtype, value.shape) if isinstance(value, np.ndarray) else type(value).__name__
+            problems.append(f"{name}: expected {dtype} {want}, got {got}")
+            ok = False
+    return ok
+
+
+def _check_agents(s: Scenario, problems: list[str]) -> None:
+    if len(set(s.track_id)) != len(s.track_id):
+        problems.append("track_id values are not unique")
+    valid = s.valid
+    if valid[:, s.num_native_steps:].any():
+        problems.append("valid steps beyond num_native_steps")
+    pad = ~valid
+    for name in ("position", "heading", "velocity", "size"):
+        value = getattr(s, name)
+        if np.any(value[pad] != 0):
+            problems.append(f"{name} is non-zero on invalid (padded) steps")
+        if not np.isfinite(value[valid]).all():
+            problems.append(f"{name} has non-finite values on valid steps")
+    if np.any(np.abs(s.heading) > np.pi + HEADING_TOL_RAD):
+        problems.append("heading not wrapped to [-pi, pi]")
+    if int(s.is_ego.sum()) > 1:
+        problems.append(f"{int(s.is_ego.sum())} agents marked is_ego")
+    if s.track_filter == "complete":
+        complete = valid[:, : s.num_native_steps].all(axis=1)
+        kept_anyway = s.is_ego | s.is_focal
+        if not (complete | kept_anyway).all():
+            problems.append("track_filter is 'complete' but an incomplete non-focal, non-ego track is present")
+
+
+def _check_map(s: Scenario, problems: list[str]) -> None:
+    offsets = s.polyline_offsets.astype(np.int64)
+    num_points = s.map_points.shape[0]
+    if offsets[0] != 0 or offsets[-1] != num_points or np.any(np.diff(offsets) < 1):
+        problems.append("polyline_offsets must start at 0, end at len(map_points) and increase strictly")
+        return
+    if not np.isfinite(s.map_points).all():
+        problems.append("map_points has non-finite values")
+        return
+    gaps = np.linalg.norm(np.diff(s.map_points.astype(np.float64), axis=0), axis=1)
+    within = np.ones(num_points - 1, dtype=bool) if num_points > 1 else np.zeros(0, dtype=bool)
+    within[offsets[1:-1] - 1] = False  # the step from one polyline's last point to the next one's first
+    limit = s.map_spacing_m * (1 + SPACING_REL_TOL) + SPACING_ABS_TOL_M
+    too_far = within & (gaps > limit)
+    if too_far.any():
+        problems.append(
+            f"{int(too_far.sum())} consecutive map points farther apart than map_spacing_m={s.map_spacing_m} "
+            f"(max {gaps[within].max():.4f} m)"
+        )
+    num_polylines = len(offsets) - 1
+    for name, index in (("edge_index", s.edge_index), ("external_edge_src", s.external_edge_src),
+                        ("signal_lane", s.signal_lane)):
+        if index.size and (index.min() < 0 or index.max() >= num_polylines):
+            problems.append(f"{name} has polyline indices outside [0, {num_polylines})")
+
+
+def _check_enums(s: Scenario, problems: list[str]) -> None:
+    for name, enum in _ENUM_FIELDS.items():
+        value = getattr(s, name)
+        if value.size and not np.isin(value, [int(m) for m in enum]).all():
+            problems.append(f"{name} has values outside {enum.__name__}")
+
+
+def validate(scenario: Scenario) -> None:
+    """Raise ValidationError listing every broken invariant (shapes, dtypes, masks, enums, map geometry)."""
+    problems: list[str] = []
+    _check_metadata(scenario, problems)
+    if _check_shapes(scenario, problems) and not problems:
+        _check_agents(scenario, problems)
+        _check_map(scenario, problems)
+        _check_enums(scenario, problems)
+    if problems:
+        raise ValidationError(scenario.scenario_id, problems)
