@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import datetime
+import hashlib
 import json
 import os
 import platform
@@ -11,16 +12,35 @@ import sys
 from pathlib import Path
 
 
-def machine() -> dict:
+def loadavg() -> list[float]:
     load = os.getloadavg() if hasattr(os, "getloadavg") else (float("nan"),) * 3
+    return [round(x, 2) for x in load]
+
+
+def machine() -> dict:
     return {
         "date": datetime.date.today().isoformat(),
         "python": sys.version.split()[0],
         "platform": platform.platform(),
         "cpus": os.cpu_count(),
         "cpus_usable": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count(),
-        "loadavg_at_start": [round(x, 2) for x in load],
+        "loadavg_at_start": loadavg(),
+        "sources_sha256": sources(),
     }
+
+
+REPO = Path(__file__).resolve().parent.parent
+MEASURED_SOURCES = ("convert/argoverse2/read.py", "convert/map_builder.py", "convert/geometry.py",
+                    "convert/tracks.py", "convert/writer.py", "schema/codec.py", "schema/validate.py")
+
+
+def sources() -> dict[str, str]:
+    """Short sha256 of each measured source file, so figures can be matched to the code that produced them."""
+    out = {}
+    for rel in MEASURED_SOURCES:
+        path = REPO / rel
+        out[rel] = hashlib.sha256(path.read_bytes()).hexdigest()[:12] if path.is_file() else "missing"
+    return out
 
 
 def median(values: list[float]) -> float:

@@ -35,7 +35,7 @@ from smartpretrain.schema import ARRAY_FIELDS, META_FIELDS, Scenario, decode, en
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from _common import machine, median, table, write_json  # noqa: E402
+from _common import loadavg, machine, median, table, write_json  # noqa: E402
 from av2_copies import REAL_SAMPLES, make_copies, source_scenarios  # noqa: E402
 
 BASELINE = "none"
@@ -252,6 +252,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"    npy-per-array vs none: size {rel('npy-per-array', 'none', 'tar_kib'):.2f}x, "
               f"webdataset rate {rel('npy-per-array', 'none', 'wds_scenarios_per_s'):.2f}x")
 
+    info["loadavg_at_end"] = loadavg()
+    print(f"load avg at start {info['loadavg_at_start']}, at end {info['loadavg_at_end']} (2 usable CPUs)")
     write_json(args.json, {
         "benchmark": "codec",
         "machine": info,

@@ -33,7 +33,7 @@ import pyarrow.parquet as pq
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from _common import machine, median, table, write_json  # noqa: E402
+from _common import loadavg, machine, median, table, write_json  # noqa: E402
 from av2_copies import REAL_SAMPLES, make_copies, raw_bytes, source_scenarios  # noqa: E402
 
 TARGETS = {"conversion_vs_av2": 0.35, "workers2_vs_workers1": 1.8, "shard_vs_raw": 0.5}
@@ -72,20 +72,23 @@ def floor_orjson(items: list[Path]) -> None:
         orjson.loads(json_path.read_bytes())
 
 
-def conversion(items: list[Path], config) -> tuple[float, float]:  # noqa: ANN001
-    """read_scenario + encode for every item; returns (read seconds, encode seconds)."""
+def conversion(items: list[Path], config) -> tuple[float, float, float]:  # noqa: ANN001
+    """read_scenario + encode (+ validate, timed apart) per item; returns (read, encode, validate) seconds."""
     from smartpretrain.convert.argoverse2.read import read_scenario
-    from smartpretrain.schema import encode
+    from smartpretrain.schema import encode, validate
 
-    t_read = t_encode = 0.0
+    t_read = t_encode = t_validate = 0.0
     for folder in items:
         t0 = time.perf_counter()
         scenario, _ = read_scenario(folder, SPLIT, config)
         t1 = time.perf_counter()
         encode(scenario, config.codec)
-        t_encode += time.perf_counter() - t1
+        t2 = time.perf_counter()
+        validate(scenario)
+        t_validate += time.perf_counter() - t2
+        t_encode += t2 - t1
         t_read += t1 - t0
-    return t_read, t_encode
+    return t_read, t_encode, t_validate
 
 
 def full_convert(items: list[Path], out_dir: Path, config, workers: int) -> dict:  # noqa: ANN001
@@ -158,17 +161,18 @@ def main(argv: list[str] | None = None) -> int:
         conversion(warm, config)
 
         runs: dict[str, list[float]] = {k: [] for k in ("av2", "floor_json", "floor_orjson", "read_scenario",
-                                                       "encode", "conversion", "convert_split_w1",
+                                                       "encode", "conversion", "validate", "convert_split_w1",
                                                        "convert_split_w2")}
         manifests: dict[str, dict] = {}
         for rep in range(args.repeats):
             runs["av2"].append(timed(lambda: av2_load(items))[0])
             runs["floor_json"].append(timed(lambda: floor_json(items))[0])
             runs["floor_orjson"].append(timed(lambda: floor_orjson(items))[0])
-            t_read, t_encode = conversion(items, config)
+            t_read, t_encode, t_validate = conversion(items, config)
             runs["read_scenario"].append(t_read)
             runs["encode"].append(t_encode)
             runs["conversion"].append(t_read + t_encode)
+            runs["validate"].append(t_validate)
             for workers in (1, 2):
                 out = tmp / f"out-w{workers}"
                 seconds, manifest = timed(lambda w=workers, o=out: full_convert(items, o, config, w))
@@ -189,6 +193,7 @@ def main(argv: list[str] | None = None) -> int:
     ms = {k: 1e3 * median(v) / n for k, v in runs.items()}
     base = ms["av2"]
     throughput = {w: n / median(runs[f"convert_split_w{w}"]) for w in (1, 2)}
+    best_throughput = {w: n / min(runs[f"convert_split_w{w}"]) for w in (1, 2)}
     bytes_complete, bytes_all = shard_bytes(manifests["complete_w1"]), shard_bytes(manifests["all"])
     ratios = {
         "conversion_vs_av2": ms["conversion"] / base,
@@ -205,17 +210,20 @@ def main(argv: list[str] | None = None) -> int:
         "read_scenario": "    read_scenario alone",
         "encode": "    encode alone",
         "conversion": "(c) read_scenario + encode",
+        "validate": "    validate (not in (c); convert_split runs it)",
         "convert_split_w1": "(d) convert_split end-to-end, workers=1 (wall / N)",
         "convert_split_w2": "(d) convert_split end-to-end, workers=2 (wall / N)",
     }
-    rows = [[labels[k], f"{ms[k]:.2f}", f"{1e3 * min(runs[k]) / n:.2f}", f"{1e3 * max(runs[k]) / n:.2f}",
-             f"{ms[k] / base:.3f}x"] for k in labels]
+    best_ms = {k: 1e3 * min(v) / n for k, v in runs.items()}
+    rows = [[labels[k], f"{ms[k]:.2f}", f"{best_ms[k]:.2f}", f"{1e3 * max(runs[k]) / n:.2f}",
+             f"{ms[k] / base:.3f}x", f"{best_ms[k] / best_ms['av2']:.3f}x"] for k in labels]
     print()
-    print(table(["per scenario", "median ms", "min ms", "max ms", "vs av2"], rows,
-                f"Time per scenario (N={n}, {args.repeats} repeats)"))
+    print(table(["per scenario", "median ms", "min ms", "max ms", "vs av2", "min vs min av2"], rows,
+                f"Time per scenario (N={n}, {args.repeats} repeats; 'vs av2' = median / median av2)"))
     print()
-    print(table(["convert_split", "scenarios/s", "vs 1 worker"],
-                [[f"workers={w}", f"{throughput[w]:.1f}", f"{throughput[w] / throughput[1]:.2f}x"]
+    print(table(["convert_split", "scenarios/s (median)", "vs 1 worker", "best-of scenarios/s", "vs 1 worker"],
+                [[f"workers={w}", f"{throughput[w]:.1f}", f"{throughput[w] / throughput[1]:.2f}x",
+                  f"{best_throughput[w]:.1f}", f"{best_throughput[w] / best_throughput[1]:.2f}x"]
                  for w in (1, 2)],
                 f"Throughput ({len(manifests['complete_w1']['shards'])} shards of {args.shard_size})"))
     print()
@@ -255,6 +263,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"\ncProfile of read_scenario over the {n} copies (top 8 by tottime):")
         print(profile_text)
 
+    info["loadavg_at_end"] = loadavg()
+    print(f"load avg at start {info['loadavg_at_start']}, at end {info['loadavg_at_end']} (2 usable CPUs)")
     write_json(args.json, {
         "benchmark": "convert_av2",
         "machine": info,
@@ -266,6 +276,10 @@ def main(argv: list[str] | None = None) -> int:
         "bytes": {"raw": raw, "shards_complete": bytes_complete, "shards_all": bytes_all,
                   "source_raw_median_per_scenario": source_raw_mean},
         "ratios": ratios,
+        "ratios_best_of": {"conversion_vs_av2": best_ms["conversion"] / best_ms["av2"],
+                           "floor_vs_av2": best_ms["floor_json"] / best_ms["av2"],
+                           "workers2_vs_workers1": best_throughput[2] / best_throughput[1]},
+        "ms_per_scenario_min": best_ms,
         "targets": TARGETS,
         "targets_met": met,
         "profile_read_scenario": profile_text,

@@ -5,6 +5,7 @@ from __future__ import annotations
 import hashlib
 import json
 from dataclasses import asdict, dataclass
+from functools import cached_property
 
 from ..schema import DEFAULT_CODEC, SCHEMA_VERSION
 
@@ -35,10 +36,13 @@ class ConvertConfig:
     def as_dict(self) -> dict:
         return {**asdict(self), "converter_version": CONVERTER_VERSION, "schema_version": SCHEMA_VERSION}
 
+    @cached_property
+    def _digest(self) -> str:
+        return hashlib.sha256(json.dumps(self.as_dict(), sort_keys=True).encode()).hexdigest()[:16]
+
     def digest(self) -> str:
         """Short stable hash: two shard sets with the same digest were made by the same recipe."""
-        blob = json.dumps(self.as_dict(), sort_keys=True).encode()
-        return hashlib.sha256(blob).hexdigest()[:16]
+        return self._digest
 
     def converter_meta(self) -> dict[str, str]:
         return {"name": f"smartpretrain.convert.{self.dataset}", "version": CONVERTER_VERSION,

@@ -14,11 +14,14 @@ DEFAULT_TOLERANCE_M = 0.05
 
 
 def _resample_uniform(points: np.ndarray, offsets: np.ndarray, spacing: float
-                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Equal arc-length resampling of each polyline: points, offsets, worst deviation per line and per vertex."""
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Equal arc-length resampling of each polyline: points, offsets, and each source vertex's deviation.
+
+    Gathers use np.take and arithmetic is in place: on maps of ~10k points numpy's per-call overhead, not the
+    arithmetic, is the cost.
+    """
     num_lines = len(offsets) - 1
-    seg = np.diff(points, axis=0)
-    seg_len = np.linalg.norm(seg, axis=1)
+    seg_len = np.linalg.norm(np.diff(points, axis=0), axis=1)
     seg_len[offsets[1:-1] - 1] = 0.0  # steps between polylines are not segments
     arc = np.concatenate([[0.0], np.cumsum(seg_len)])  # global running arc length
     start_arc = arc[offsets[:-1]]
@@ -28,45 +31,47 @@ def _resample_uniform(points: np.ndarray, offsets: np.ndarray, spacing: float
     counts = pieces + 1
     new_offsets = np.concatenate([[0], np.cumsum(counts)])
     line_of = np.repeat(np.arange(num_lines), counts)
-    j = np.arange(new_offsets[-1]) - new_offsets[line_of]
     step = np.divide(length, pieces, out=np.zeros_like(length), where=pieces > 0)
-    target = start_arc[line_of] + j * step[line_of]
-    # The segment containing each target, searched only inside the target's own polyline.
+    target = np.arange(new_offsets[-1], dtype=np.float64)
+    target -= np.take(new_offsets, line_of)
+    target *= np.take(step, line_of)
+    target += np.take(start_arc, line_of)
+    # The segment containing each target, kept inside the target's own polyline.
+    first = np.take(offsets, line_of)
     seg_index = np.searchsorted(arc, target, side="right") - 1
-    seg_index = np.clip(seg_index, offsets[line_of], np.maximum(offsets[line_of + 1] - 2, offsets[line_of]))
-    seg_len_at = seg_len[np.minimum(seg_index, len(seg_len) - 1)] if len(seg_len) else np.zeros(len(seg_index))
-    frac = np.divide(target - arc[seg_index], seg_len_at, out=np.zeros_like(target), where=seg_len_at > 0)
-    frac = np.clip(frac, 0.0, 1.0)
-    nxt = np.minimum(seg_index + 1, len(points) - 1)
-    out = points[seg_index] + frac[:, None] * (points[nxt] - points[seg_index])
-    last = new_offsets[1:] - 1
-    out[last] = points[offsets[1:] - 1]  # end points exactly, not up to rounding
+    np.clip(seg_index, first, np.maximum(np.take(offsets, line_of + 1) - 2, first), out=seg_index)
+    seg_len_at = np.take(seg_len, np.minimum(seg_index, len(seg_len) - 1)) if len(seg_len) else np.zeros(len(target))
+    frac = np.divide(target - np.take(arc, seg_index), seg_len_at, out=np.zeros_like(target), where=seg_len_at > 0)
+    np.clip(frac, 0.0, 1.0, out=frac)
+    out = np.take(points, seg_index, axis=0)
+    delta = np.take(points, np.minimum(seg_index + 1, len(points) - 1), axis=0)
+    delta -= out
+    delta *= frac[:, None]
+    out += delta
+    out[new_offsets[1:] - 1] = points[offsets[1:] - 1]  # end points exactly, not up to rounding
     out[new_offsets[:-1]] = points[offsets[:-1]]
-    deviation, vertex_deviation = _vertex_deviation(points, offsets, arc, start_arc, step, pieces, out,
-                                                    new_offsets)
-    return out, new_offsets, deviation, vertex_deviation
+    return out, new_offsets, _vertex_deviation(points, offsets, arc, start_arc, step, pieces, out, new_offsets)
 
 
 def _vertex_deviation(points: np.ndarray, offsets: np.ndarray, arc: np.ndarray, start_arc: np.ndarray,
-                      step: np.ndarray, pieces: np.ndarray, out: np.ndarray, new_offsets: np.ndarray
-                      ) -> tuple[np.ndarray, np.ndarray]:
-    """Per polyline: the largest distance of a source vertex from the resampled polyline segment spanning it."""
-    num_lines = len(offsets) - 1
-    line_of = np.repeat(np.arange(num_lines), np.diff(offsets))
-    has_pieces = pieces[line_of] > 0
-    local = arc - start_arc[line_of]
-    k = np.floor(np.divide(local, step[line_of], out=np.zeros_like(local), where=has_pieces)).astype(np.int64)
-    k = np.clip(k, 0, np.maximum(pieces[line_of] - 1, 0))
-    a = out[new_offsets[line_of] + k]
-    b = out[np.minimum(new_offsets[line_of] + k + 1, new_offsets[line_of + 1] - 1)]
-    ab = b - a
+                      step: np.ndarray, pieces: np.ndarray, out: np.ndarray, new_offsets: np.ndarray) -> np.ndarray:
+    """Distance of each source vertex from the resampled segment spanning its arc position."""
+    line_of = np.repeat(np.arange(len(offsets) - 1), np.diff(offsets))
+    line_pieces = np.take(pieces, line_of)
+    local = arc - np.take(start_arc, line_of)
+    k = np.floor(np.divide(local, np.take(step, line_of), out=np.zeros_like(local), where=line_pieces > 0))
+    k = np.clip(k.astype(np.int64), 0, np.maximum(line_pieces - 1, 0))
+    k += np.take(new_offsets, line_of)
+    a = np.take(out, k, axis=0)
+    ab = np.take(out, np.minimum(k + 1, np.take(new_offsets, line_of + 1) - 1), axis=0)
+    ab -= a
+    rel = points - a
     denom = np.einsum("ij,ij->i", ab, ab)
-    t = np.clip(np.divide(np.einsum("ij,ij->i", points - a, ab), denom, out=np.zeros(len(points)),
-                          where=denom > 0), 0.0, 1.0)
-    dist = np.linalg.norm(points - (a + t[:, None] * ab), axis=1)
-    worst = np.zeros(num_lines)
-    np.maximum.at(worst, line_of, dist)
-    return worst, dist
+    t = np.divide(np.einsum("ij,ij->i", rel, ab), denom, out=np.zeros(len(points)), where=denom > 0)
+    np.clip(t, 0.0, 1.0, out=t)
+    ab *= t[:, None]
+    rel -= ab
+    return np.sqrt(np.einsum("ij,ij->i", rel, rel))
 
 
 def _ranges(starts: np.ndarray, ends: np.ndarray) -> np.ndarray:
@@ -99,46 +104,44 @@ def resample_polylines(points: np.ndarray, offsets: np.ndarray, spacing: float,
     if num_lines < 1:
         return np.zeros((0, 3)), np.zeros(1, dtype=np.int64)
     line_of = np.repeat(np.arange(num_lines), np.diff(offsets))
-    # Pieces run between break points: polyline ends, sharp corners, and (after a pass) any vertex that the
-    # equal spacing moved farther than the tolerance. Each extra pass only adds break points.
+    # Pieces run between break points: polyline ends and sharp corners first; a piece in which the equal
+    # spacing still moved a source vertex too far is split there and redone (only that piece, not the map).
     breaks = _corners(points, offsets, spacing, tolerance)
     breaks[offsets[:-1]] = True
     breaks[offsets[1:] - 1] = True
+    b = np.flatnonzero(breaks)
+    same = line_of[b[:-1]] == line_of[b[1:]]
     single = offsets[:-1][np.diff(offsets) == 1]
-    while True:
-        b = np.flatnonzero(breaks)
-        same = line_of[b[:-1]] == line_of[b[1:]]
-        starts = np.concatenate([b[:-1][same], single])
-        ends = np.concatenate([b[1:][same], single])
-        order = np.argsort(starts, kind="stable")
-        starts, ends = starts[order], ends[order]
+    starts = np.concatenate([b[:-1][same], single])
+    ends = np.concatenate([b[1:][same], single])
+    done_starts, done_counts, done_points = [], [], []
+    while len(starts):
+        counts = ends - starts + 1
         index = _ranges(starts, ends)
-        piece_offsets = np.concatenate([[0], np.cumsum(ends - starts + 1)])
-        out, out_offsets, piece_dev, vertex_dev = _resample_uniform(points[index], piece_offsets, spacing)
+        piece_offsets = np.concatenate([[0], np.cumsum(counts)])
+        out, out_offsets, vertex_dev = _resample_uniform(np.take(points, index, axis=0), piece_offsets, spacing)
+        piece_of = np.repeat(np.arange(len(counts)), counts)
         far = vertex_dev > tolerance
-        if not far.any():
-            break
+        redo = np.zeros(len(counts), dtype=bool)
+        redo[piece_of[far]] = True
+        keep = ~redo
+        done_starts.append(starts[keep])
+        done_counts.append(np.diff(out_offsets)[keep])
+        done_points.append(out[_ranges(out_offsets[:-1][keep], out_offsets[1:][keep] - 1)])
         breaks[index[far]] = True
+        cut = np.flatnonzero(redo[piece_of] & breaks[index])
+        same = piece_of[cut[:-1]] == piece_of[cut[1:]]
+        starts, ends = index[cut[:-1]][same], index[cut[1:]][same]
+    starts = np.concatenate(done_starts)
+    counts = np.concatenate(done_counts)
+    stored = np.concatenate(done_points)
+    order = np.argsort(starts, kind="stable")
+    stored_offsets = np.concatenate([[0], np.cumsum(counts)])
+    out = stored[_ranges(stored_offsets[:-1][order], stored_offsets[1:][order] - 1)]
+    starts, counts = starts[order], counts[order]
     # Join the pieces of each polyline: a piece that does not start its polyline repeats its predecessor's end.
-    starts_line = breaks[starts] & np.isin(starts, offsets[:-1])
+    starts_line = np.isin(starts, offsets[:-1])
     keep = np.ones(len(out), dtype=bool)
-    keep[out_offsets[:-1][~starts_line]] = False
-    piece_line = line_of[starts]
-    counts = np.bincount(piece_line, weights=np.diff(out_offsets) - (~starts_line), minlength=num_lines)
-    return out[keep], np.concatenate([[0], np.cumsum(counts.astype(np.int64))])
-
-
-def max_deviation(source: np.ndarray, resampled: np.ndarray) -> float:
-    """Symmetric Hausdorff-style distance between two polylines (points to segments), for tests and checks."""
-
-    def one_way(pts: np.ndarray, line: np.ndarray) -> float:
-        if len(line) == 1:
-            return float(np.linalg.norm(pts - line[0], axis=1).max())
-        a, b = line[:-1], line[1:]
-        ab = b - a
-        denom = np.maximum((ab * ab).sum(-1), 1e-18)
-        t = np.clip(((pts[:, None, :] - a[None]) * ab[None]).sum(-1) / denom[None], 0, 1)
-        proj = a[None] + t[..., None] * ab[None]
-        return float(np.linalg.norm(pts[:, None, :] - proj, axis=-1).min(axis=1).max())
-
-    return max(one_way(source, resampled), one_way(resampled, source))
+    keep[np.concatenate([[0], np.cumsum(counts)[:-1]])[~starts_line]] = False
+    per_line = np.bincount(line_of[starts], weights=counts - (~starts_line), minlength=num_lines)
+    return out[keep], np.concatenate([[0], np.cumsum(per_line.astype(np.int64))])

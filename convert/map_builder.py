@@ -1,7 +1,8 @@
 """Collects a scenario's map polylines and typed links in source terms, then emits schema arrays.
 
-Readers add polylines in world coordinates and link them by index; resampling, origin subtraction and
-dtype conversion happen once, vectorized, in `build`, so every dataset gets the same map contract.
+Readers add polylines in world coordinates (one at a time, or a block of many at once, which is what keeps a
+400-polyline map cheap) and link them by index; resampling, origin subtraction and dtype conversion happen once,
+vectorized, in `build`, so every dataset gets the same map contract.
 """
 
 from __future__ import annotations
@@ -11,43 +12,70 @@ import numpy as np
 from ..schema import EdgeType, PolylineType
 from .geometry import resample_polylines
 
-_ATTRS = ("polyline_type", "polyline_source_id", "lane_type", "mark_type", "road_edge_type", "is_intersection",
-          "turn_direction", "has_traffic_control", "speed_limit_mps")
-_DTYPES = {"polyline_type": np.uint8, "polyline_source_id": np.int64, "lane_type": np.uint8,
-           "mark_type": np.uint8, "road_edge_type": np.uint8, "is_intersection": bool,
-           "turn_direction": np.uint8, "has_traffic_control": bool, "speed_limit_mps": np.float32}
+# attribute -> (dtype, value for polylines that do not carry it)
+_ATTRS: dict[str, tuple[type, object]] = {
+    "polyline_type": (np.uint8, None),
+    "polyline_source_id": (np.int64, None),
+    "lane_type": (np.uint8, 0),
+    "mark_type": (np.uint8, 0),
+    "road_edge_type": (np.uint8, 0),
+    "is_intersection": (bool, False),
+    "turn_direction": (np.uint8, 0),
+    "has_traffic_control": (bool, False),
+    "speed_limit_mps": (np.float32, float("nan")),
+}
 
 
 class MapBuilder:
     def __init__(self) -> None:
         self._points: list[np.ndarray] = []
-        self._attrs: dict[str, list] = {name: [] for name in _ATTRS}
-        self._edges: list[tuple[int, int, int]] = []
+        self._counts: list[np.ndarray] = []
+        self._attrs: dict[str, list[np.ndarray]] = {name: [] for name in _ATTRS}
+        self._size = 0
+        self._edges: list[np.ndarray] = []
         self._external: list[tuple[int, int, int]] = []
 
     def __len__(self) -> int:
-        return len(self._points)
+        return self._size
 
-    def add(self, points: np.ndarray, polyline_type: PolylineType, source_id: int, *, lane_type: int = 0,
-            mark_type: int = 0, road_edge_type: int = 0, is_intersection: bool = False, turn_direction: int = 0,
-            has_traffic_control: bool = False, speed_limit_mps: float = float("nan")) -> int:
-        """Add one polyline [n,3] (world frame, float64, n >= 1) and return its index."""
-        self._points.append(points)
-        for name, value in zip(_ATTRS, (int(polyline_type), int(source_id), int(lane_type), int(mark_type),
-                                        int(road_edge_type), bool(is_intersection), int(turn_direction),
-                                        bool(has_traffic_control), float(speed_limit_mps))):
-            self._attrs[name].append(value)
-        return len(self._points) - 1
+    def extend(self, points: np.ndarray, counts: np.ndarray, polyline_type: PolylineType | np.ndarray,
+               source_id: np.ndarray, **attrs: np.ndarray | float | int) -> np.ndarray:
+        """Add a block of polylines: concatenated world points [P,3] with `counts` points each (all >= 1).
 
-    def link(self, src: int, relation: EdgeType, dst: int) -> None:
-        self._edges.append((src, dst, int(relation)))
+        Attributes are arrays (one value per polyline) or scalars; returns the new polylines' indices.
+        """
+        counts = np.asarray(counts, dtype=np.int64)
+        n = len(counts)
+        unknown = set(attrs) - set(_ATTRS)
+        if unknown:
+            raise TypeError(f"unknown polyline attributes {sorted(unknown)}")
+        values = {"polyline_type": polyline_type, "polyline_source_id": source_id, **attrs}
+        for name, (dtype, default) in _ATTRS.items():
+            value = values.get(name, default)
+            self._attrs[name].append(np.broadcast_to(np.asarray(value, dtype=dtype), (n,)))
+        self._points.append(np.asarray(points, dtype=np.float64).reshape(-1, 3))
+        self._counts.append(counts)
+        first = self._size
+        self._size += n
+        return np.arange(first, self._size)
+
+    def add(self, points: np.ndarray, polyline_type: PolylineType, source_id: int, **attrs: float | int) -> int:
+        """Add one polyline [n,3] (world frame, n >= 1) and return its index."""
+        points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        return int(self.extend(points, [len(points)], polyline_type, [source_id], **attrs)[0])
+
+    def link(self, src: int | np.ndarray, relation: EdgeType, dst: int | np.ndarray) -> None:
+        """Typed edges src -> dst (scalars or equal-length index arrays)."""
+        src, dst = np.broadcast_arrays(np.asarray(src, dtype=np.int64), np.asarray(dst, dtype=np.int64))
+        block = np.stack([src.ravel(), dst.ravel(), np.full(src.size, int(relation))], axis=1)
+        self._edges.append(block)
 
     def link_external(self, src: int, relation: EdgeType, target_source_id: int) -> None:
         """A link to a map element outside this scenario's map: kept by source id, since no index exists."""
         self._external.append((src, int(target_source_id), int(relation)))
 
     def build(self, origin: np.ndarray, spacing: float, tolerance: float) -> dict[str, np.ndarray]:
-        counts = [len(p) for p in self._points]
+        counts = np.concatenate(self._counts) if self._counts else np.zeros(0, dtype=np.int64)
         offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
         raw = np.concatenate(self._points) if self._points else np.zeros((0, 3))
         points, new_offsets = resample_polylines(raw, offsets, spacing, tolerance)
@@ -55,9 +83,10 @@ class MapBuilder:
             "map_points": (points - origin).astype(np.float32),
             "polyline_offsets": new_offsets.astype(np.int32),
         }
-        for name in _ATTRS:
-            out[name] = np.asarray(self._attrs[name], dtype=_DTYPES[name])
-        edges = np.asarray(self._edges, dtype=np.int64).reshape(-1, 3)
+        for name, (dtype, _) in _ATTRS.items():
+            parts = self._attrs[name]
+            out[name] = np.concatenate(parts).astype(dtype) if parts else np.zeros(0, dtype=dtype)
+        edges = np.concatenate(self._edges) if self._edges else np.zeros((0, 3), dtype=np.int64)
         out["edge_index"] = edges[:, :2].astype(np.int32)
         out["edge_type"] = edges[:, 2].astype(np.uint8)
         external = np.asarray(self._external, dtype=np.int64).reshape(-1, 3)

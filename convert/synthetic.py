@@ -12,7 +12,12 @@ All coordinates in a `Scene` are local (metres, relative to `Scene.origin`); wri
 large world coordinates like the real data. Everything is drawn from one `numpy.random.Generator` seeded by `seed`,
 so a seed fixes the scene. Horizons and dt come only from the arguments of `simulate_scene`.
 
-Measured: ~10 ms per scene (110 steps, ~40 agents) on one core; see tests/convert/test_synthetic.py.
+Measured on the 2-core dev box (shared with other jobs), best of 3 per scene over 60 scenes of 110 steps and
+~45 agents: median 19 ms, p90 24 ms per scene on one core (tests/convert/test_synthetic.py keeps a loose guard).
+
+Known simplifications: agents only follow agents of their own approach lane (plus left turns that give way to
+oncoming traffic, and merges that wait for a gap), so vehicles from different approaches can rarely overlap
+inside the junction or where two flows join one exit lane; pedestrians do not interact with vehicles.
 """
 
 from __future__ import annotations
@@ -57,6 +62,7 @@ _DYNAMIC_SIZES: dict[str, tuple[tuple[float, float, float], tuple[float, float, 
 }
 
 _GREEN, _YELLOW, _RED = 0, 1, 2
+_LANE_STEP, _LANE_JITTER = 1.95, 0.012  # real AV2 centrelines: ~1.95 m median spacing, never above ~2.0 m
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -154,8 +160,9 @@ def _interp_xy(t: np.ndarray, s: np.ndarray, p: np.ndarray) -> np.ndarray:
     return np.column_stack([np.interp(t, s, p[:, 0]), np.interp(t, s, p[:, 1])])
 
 
-def _even(p: np.ndarray, step: float, rng: np.random.Generator, jitter: float = 0.08) -> np.ndarray:
-    """Resample a polyline at <= `step` metres with a little along-track jitter (real maps are not regular)."""
+def _even(p: np.ndarray, step: float, rng: np.random.Generator, jitter: float = 0.012) -> np.ndarray:
+    """Resample a polyline at ~`step` metres with a little along-track jitter (real maps are not regular); a
+    segment stays below step * (1 + 2 * jitter)."""
     s = _arclen(p)
     n = max(2, math.ceil(s[-1] / step - 1e-9) + 1)
     t = np.linspace(0.0, s[-1], n)
@@ -171,6 +178,15 @@ def _densify(p: np.ndarray, step: float) -> np.ndarray:
     seg = np.repeat(np.arange(len(d)), k)
     j = np.arange(int(k.sum())) - np.repeat(np.cumsum(k) - k, k) + 1
     return np.concatenate([p[:1], p[seg] + (j / k[seg])[:, None] * d[seg]])
+
+
+def _derivative(x: np.ndarray, dt: float) -> np.ndarray:
+    """Time derivative along axis 0: central differences inside, one-sided at the ends (as np.gradient)."""
+    out = np.empty_like(x)
+    out[1:-1] = (x[2:] - x[:-2]) / (2.0 * dt)
+    out[0] = (x[1] - x[0]) / dt
+    out[-1] = (x[-1] - x[-2]) / dt
+    return out
 
 
 def _tangent(p: np.ndarray) -> np.ndarray:
@@ -265,7 +281,9 @@ class _Path:
     def make(cls, pts: np.ndarray, step: float = 1.0) -> _Path:
         xy = _densify(pts, step)
         d = np.diff(xy, axis=0)
-        seg = np.unwrap(np.arctan2(d[:, 1], d[:, 0]))
+        raw = np.arctan2(d[:, 1], d[:, 0])
+        turn = np.diff(raw)
+        seg = raw[0] + np.concatenate([[0.0], np.cumsum((turn + math.pi) % (2 * math.pi) - math.pi)])  # unwrapped
         ang = np.concatenate([[seg[0]], 0.5 * (seg[:-1] + seg[1:]), [seg[-1]]])
         return cls(xy=xy, s=_arclen(xy), ang=ang)
 
@@ -289,6 +307,7 @@ class _Route:
     s_exit: float
     v_turn: float
     turn: str
+    yield_arm: int = -1  # left turns give way to traffic from this (opposing) arm
 
 
 @dataclass
@@ -318,10 +337,10 @@ def _straight_geometry(
     (ax, ay), (bx, by) = a, b
     dx, dy = bx - ax, by - ay
     length = math.hypot(dx, dy)
-    n = max(2, math.ceil(length / 2.0 - 1e-9) + 1)
+    n = max(2, math.ceil(length / _LANE_STEP - 1e-9) + 1)
     t = np.arange(n) / (n - 1)
     if n > 2:
-        t[1:-1] += rng.uniform(-0.08, 0.08, n - 2) / (n - 1)
+        t[1:-1] += rng.uniform(-_LANE_JITTER, _LANE_JITTER, n - 2) / (n - 1)
     center = np.empty((n, 2))
     center[:, 0] = ax + dx * t
     center[:, 1] = ay + dy * t
@@ -336,7 +355,7 @@ def _curved_geometry(
     dense: np.ndarray, width: float, rng: np.random.Generator
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Centreline resampled at <= 2 m from a dense curve, boundaries offset at every centreline point."""
-    center = _even(dense, 2.0, rng)
+    center = _even(dense, _LANE_STEP, rng, _LANE_JITTER)
     side = 0.5 * width * _rot90(_tangent(center))
     return center, center + side, center - side
 
@@ -558,8 +577,17 @@ def _build_network(rng: np.random.Generator, ground: _Ground) -> _Network:
         for kind, off in arm.offsets.items():
             p0 = r_stop * arm.u - off * arm.n
             p1 = arm.length * arm.u - off * arm.n
-            routes.append(_Route(_Path.make(np.stack([p0, p1])), 100 + 10 * bi + _IN_KINDS.index(kind), -1,
-                                 -math.inf, -math.inf, math.inf, "NONE"))
+            routes.append(
+                _Route(
+                    _Path.make(np.stack([p0, p1])),
+                    100 + 10 * bi + _IN_KINDS.index(kind),
+                    -1,
+                    -math.inf,
+                    -math.inf,
+                    math.inf,
+                    "NONE",
+                )
+            )
             out_routes[(bi, kind)] = len(routes) - 1
 
     def find_arm(angle: float) -> int:
@@ -611,7 +639,8 @@ def _build_network(rng: np.random.Generator, ground: _Ground) -> _Network:
                 radius = float(np.hypot(*(p3 - p0))) / math.sqrt(2.0)
                 v_turn = math.inf if turn == "NONE" else float(np.clip(math.sqrt(2.5 * radius), 3.5, 8.0))
                 group = 10 * ai + _IN_KINDS.index(kind)
-                routes.append(_Route(path, group, ai, s_stop, s_stop + conn_len, v_turn, turn))
+                opposing = find_arm(arm.angle + math.pi) if turn == "LEFT" else -1
+                routes.append(_Route(path, group, ai, s_stop, s_stop + conn_len, v_turn, turn, opposing))
                 in_routes[(ai, kind)].append(len(routes) - 1)
 
     crosswalks: list[SceneCrosswalk] = []
@@ -660,8 +689,14 @@ class _Mover:
     b: float
     headway: float
     lateral: float = 0.0  # constant offset along the route's left normal (cyclists ride at the kerb)
-    lane_change: float = 0.0  # initial offset of a lane change that ends on the route's lane
     role: str = ""  # "ego" | "focal" | ""
+    # A lane change onto the route's lane: starts in `group` offset by `lane_change` metres, joins `lc_group`
+    # once s passes `lc_from` and the gap there is acceptable (forced at `lc_to`), over `lc_ramp` metres.
+    lane_change: float = 0.0
+    lc_group: int = -1
+    lc_from: float = math.inf
+    lc_to: float = math.inf
+    lc_ramp: float = 25.0
 
 
 def _size(rng: np.random.Generator, object_type: str) -> np.ndarray:
@@ -686,12 +721,14 @@ def _light_states(rng: np.random.Generator, t: np.ndarray, arms: list[_Arm]) -> 
 
 def _run_idm(
     movers: list[_Mover], net: _Network, lights: np.ndarray, num_steps: int, dt: float
-) -> tuple[np.ndarray, np.ndarray]:
-    """Integrate all lane followers with the Intelligent Driver Model; returns s [T,N] and active [T,N].
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Integrate all lane followers with the Intelligent Driver Model (signals, turn speeds, left turns that
+    give way to oncoming traffic, lane changes with gap acceptance).
 
-    Followers never overtake inside a group, so each agent's leader only changes when someone enters or leaves;
-    it is recomputed then, not every step (this loop is the simulator's hot spot). Arrays carry one extra
-    "nobody" slot at index N (infinitely far ahead) that agents without a leader point to.
+    Returns s [T,N], active [T,N] and the arc length where each lane changer merged (inf: not in the scene).
+    Followers never overtake inside a group, so each agent's leader only changes when someone enters, leaves or
+    merges; it is recomputed then, not every step (this loop is the simulator's hot spot). Arrays carry one extra
+    "nobody" slot at index N (far ahead) that agents without a leader point to.
     """
     n = len(movers)
     routes = [net.routes[m.route] for m in movers]
@@ -708,6 +745,7 @@ def _run_idm(
     sqrt_ab = 2.0 * np.sqrt(a_max * col([m.b for m in movers], 1.0))
     s_stop = col([r.s_stop for r in routes], -np.inf)
     s_exit = col([r.s_exit for r in routes], -np.inf)
+    s_conflict = 0.5 * (s_stop + s_exit)  # oncoming traffic has passed a left turner's path about mid-junction
     vt2 = col([r.v_turn for r in routes], np.inf) ** 2
     s_cap = col([r.path.length - 0.5 if m.role else np.inf for m, r in zip(movers, routes, strict=True)], np.inf)
     s_end = col([r.path.length - 0.5 for r in routes], np.inf)
@@ -715,38 +753,77 @@ def _run_idm(
     group = np.array([m.group for m in movers] + [-1])
     forced = np.array([m.role != "" for m in movers] + [False])
     arm = np.array([r.arm for r in routes] + [-1])
+    n_arms = lights.shape[1]
+    through = (arm >= 0) & np.array([r.turn != "LEFT" for r in routes] + [False])
+    yield_arm = np.array([r.yield_arm if r.yield_arm >= 0 else n_arms for r in routes] + [n_arms])
+    gives_way = yield_arm < n_arms
+    lc_group = np.array([m.lc_group for m in movers] + [-1])
+    lc_from = col([m.lc_from if m.lc_group >= 0 else np.inf for m in movers], np.inf)
+    lc_to = np.array([m.lc_to for m in movers] + [np.inf])
+    switch = np.full(n, np.inf)
     # Per-step signal facts for each agent: must it consider stopping, and with which braking budget (v^2/div).
     state = lights[:, np.maximum(arm, 0)]
     must_stop = (arm >= 0)[None, :] & (state != _GREEN)
     brake_div = np.where(state == _YELLOW, 6.0, 12.0)  # yellow: stop if 3 m/s^2 suffices; red: up to 6 m/s^2
 
+    stop_front = s_stop - half_len  # s at which the front bumper reaches the stop line
+    onc_lo = s_stop - 3.0  # oncoming traffic counts from 3 m + 2 s before its stop line ...
+    s_end_free = np.where(forced, np.inf, s_end)  # ... agents leave at the end of their route, ego/focal never
+    any_left = bool(gives_way.any())
     active = spawn == 0
     active[n] = False
-    pending = ~active
-    pending[n] = False
-    out_s = np.empty((num_steps, n))
-    out_a = np.empty((num_steps, n), dtype=bool)
+    waiting = sorted((int(spawn[i]), i) for i in range(n) if spawn[i] > 0)  # pending arrivals, by time
+    lc_left = int((lc_group >= 0).sum())
+    out_s = np.empty((num_steps, n + 1))
+    out_a = np.empty((num_steps, n + 1), dtype=bool)
     lead = np.full(n + 1, n)
+    hl_pair = half_len[lead] + half_len
+    act_through = active & through
     changed = True
     for t in range(num_steps):
-        for i in np.flatnonzero(pending & (spawn <= t)):  # enter at the far end only when the lane is clear
-            same = active & (group == group[i])
-            if not same.any() or s[same].min() > 2.0 * half_len[i] + 8.0:
-                active[i], pending[i], s[i], changed = True, False, 0.0, True
-        out_s[t], out_a[t] = s[:n], active[:n]
+        if waiting and waiting[0][0] <= t:  # enter at the far end only when the lane there is clear
+            still: list[tuple[int, int]] = []
+            for k, (due, i) in enumerate(waiting):
+                if due > t:
+                    still += waiting[k:]
+                    break
+                same = active & (group == group[i])
+                if not same.any() or s[same].min() > 2.0 * half_len[i] + 8.0:
+                    active[i], s[i], changed = True, 0.0, True
+                else:
+                    still.append((due, i))
+            waiting = still
+        out_s[t], out_a[t] = s, active
         if t == num_steps - 1:
             break
+        if lc_left:
+            for i in np.flatnonzero(s >= lc_from):  # lane changes: merge into an acceptable gap
+                others = active & (group == lc_group[i])
+                ahead, behind = s[others] - s[i], s[i] - s[others]
+                room_ahead = ahead[ahead >= 0].min(initial=np.inf) - 2.0 * half_len[i]
+                room_behind = behind[behind > 0].min(initial=np.inf) - 2.0 * half_len[i]
+                if (room_ahead > 4.0 + 0.5 * v[i] and room_behind > 6.0 + v[i]) or s[i] >= lc_to[i]:
+                    group[i], lc_from[i], switch[i], changed = lc_group[i], np.inf, s[i], True
+                    lc_left -= 1
         if changed:
             idx = np.flatnonzero(active)
             order = idx[np.lexsort((s[idx], group[idx]))]
             lead.fill(n)
             same = group[order[:-1]] == group[order[1:]]
             lead[order[:-1][same]] = order[1:][same]
+            hl_pair = half_len[lead] + half_len
+            act_through = active & through
             changed = False
-        gap = s[lead] - s - half_len[lead] - half_len
+        gap = s[lead] - s - hl_pair
         v_lead = v[lead]
-        d_stop = s_stop - s - half_len
-        stop = must_stop[t] & (d_stop > -0.5) & (d_stop < gap) & (d_stop * brake_div[t] > v * v)
+        d_stop = stop_front - s
+        halt = must_stop[t]
+        if any_left:  # unprotected left turns wait while oncoming traffic is close to or in the junction
+            oncoming = act_through & (((s > onc_lo - 2.0 * v) & (v > 0.5)) | (s > s_stop)) & (s < s_conflict)
+            busy = np.bincount(arm[oncoming], minlength=n_arms + 1) > 0
+            busy[n_arms] = False
+            halt = halt | (gives_way & busy[yield_arm])
+        stop = halt & (d_stop > -0.5) & (d_stop < gap) & (d_stop * brake_div[t] > v * v)
         gap = np.where(stop, d_stop, gap)
         v_lead = np.where(stop, 0.0, v_lead)
         v_des = np.where(s < s_exit, np.minimum(v0, np.sqrt(vt2 + 3.0 * np.maximum(s_stop - s, 0.0))), v0)
@@ -755,11 +832,12 @@ def _run_idm(
         vn = np.maximum(v + np.clip(acc, -7.0, a_max) * dt, 0.0)
         s = np.where(active, np.minimum(s + 0.5 * (v + vn) * dt, s_cap), s)
         v = np.where(active, vn, v)
-        gone = active & ~forced & (s >= s_end)
+        gone = active & (s >= s_end_free)
         if gone.any():
             active &= ~gone
             changed = True
-    return out_s, out_a
+    out_s, out_a = out_s[:, :n], out_a[:, :n]
+    return out_s, out_a, switch
 
 
 def _smoothstep(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -770,12 +848,13 @@ def _smoothstep(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _mover_states(
-    m: _Mover, net: _Network, s: np.ndarray, rng: np.random.Generator
+    m: _Mover, net: _Network, s: np.ndarray, switch: float, rng: np.random.Generator
 ) -> tuple[np.ndarray, np.ndarray]:
     """Positions [T,2] and headings [T] of a lane follower from its arc length over time.
 
-    Lateral offsets (kerb offset, a driver's slow wobble, a lane change) are functions of s, so the heading, the
-    tangent plus atan(d offset / ds), stays consistent with the motion and is held while the agent stands still.
+    Lateral offsets (kerb offset, a driver's slow wobble, a lane change centred where the IDM let it merge) are
+    functions of s, so the heading, the tangent plus atan(d offset / ds), stays consistent with the motion and is
+    held while the agent stands still.
     """
     route = net.routes[m.route]
     base, ang = route.path.at(s)
@@ -783,14 +862,10 @@ def _mover_states(
     off = m.lateral + amp * np.sin(2 * math.pi * s / lam + ph)
     doff = amp * 2 * math.pi / lam * np.cos(2 * math.pi * s / lam + ph)
     if m.lane_change:
-        ramp = float(rng.uniform(20.0, 35.0))
-        hi = route.s_stop - 5.0 - ramp
-        lo = float(s[0]) - 10.0
-        if hi > lo:
-            s_lc = float(rng.uniform(lo, hi))
-            h, dh = _smoothstep((s - s_lc) / ramp)
-            off = off + m.lane_change * (1.0 - h)
-            doff = doff - m.lane_change * dh / ramp
+        start = min(switch, m.lc_to) - 0.5 * m.lc_ramp  # never merged in the scene: it merges after it
+        h, dh = _smoothstep((s - start) / m.lc_ramp)
+        off = off + m.lane_change * (1.0 - h)
+        doff = doff - m.lane_change * dh / m.lc_ramp
     normal = np.column_stack([-np.sin(ang), np.cos(ang)])
     return base + off[:, None] * normal, ang + np.arctan(doff)
 
@@ -800,7 +875,7 @@ def _spawn_movers(
 ) -> list[_Mover]:
     """Ego, focal, queued and moving traffic on every lane, and arrivals at the far ends during the scene."""
     arms = net.arms
-    density = float(rng.uniform(0.35, 1.0))
+    density = float(rng.uniform(0.3, 0.85))
     movers: list[_Mover] = []
 
     def vehicle_type() -> str:
@@ -815,14 +890,27 @@ def _spawn_movers(
         else:
             v0 = float(rng.uniform(8.5, 13.5))
         return _Mover(
-            route, group, s, min(v, v0), spawn, otype, _size(rng, otype), v0,
-            float(rng.uniform(1.0, 2.0)), float(rng.uniform(1.8, 3.0)), float(rng.uniform(0.9, 1.8)), role=role,
+            route,
+            group,
+            s,
+            min(v, v0),
+            spawn,
+            otype,
+            _size(rng, otype),
+            v0,
+            float(rng.uniform(1.0, 2.0)),
+            float(rng.uniform(1.8, 3.0)),
+            float(rng.uniform(0.9, 1.8)),
+            role=role,
         )
 
-    vehicle_keys = [k for k in net.in_routes if k[1] != "bike"]
+    vehicle_keys = [k for k, o in net.in_routes.items() if k[1] != "bike" and o]
     ego_key = vehicle_keys[int(rng.integers(len(vehicle_keys)))]
     multi = [k for k in vehicle_keys if k != ego_key and len(net.in_routes[k]) >= 2]
     pool = multi or [k for k in vehicle_keys if k != ego_key]
+    green = [k for k in pool if lights[current_step, k[0]] == _GREEN]
+    if green and rng.random() < 0.8:  # mostly a focal that goes through the junction in its future
+        pool = green
     focal_key = pool[int(rng.integers(len(pool)))]
     for key, role in ((ego_key, "ego"), (focal_key, "focal")):
         r = net.in_routes[key][int(rng.integers(len(net.in_routes[key])))]
@@ -843,30 +931,36 @@ def _spawn_movers(
     for (ai, kind), options in net.in_routes.items():
         if kind == "bike" or not options:
             continue
-        route0 = net.routes[options[0]]
+        group = net.routes[options[0]].group
+        s_stop = net.routes[options[0]].s_stop
         red = lights[0, ai] != _GREEN
-        s = route0.s_stop - float(rng.uniform(1.0, 15.0))
+        other = "outer" if kind == "inner" else "inner"
+        s = s_stop - float(rng.uniform(1.0, 15.0))
+        platoon: list[float] = []
         while s > 5.0:  # queue / platoon on the approach, placed from the stop line backwards
-            other = "outer" if kind == "inner" else "inner"
-            lane_change = kind in ("inner", "outer") and other in arms[ai].offsets and rng.random() < 0.18
-            target = (ai, other) if lane_change else (ai, kind)
-            r = net.in_routes[target][int(rng.integers(len(net.in_routes[target])))]
-            if free(net.routes[r].group, s):
-                near_stop = route0.s_stop - s < 40.0
-                v = 0.0 if red and near_stop else float(rng.uniform(6.0, 12.0))
-                m = new(r, net.routes[r].group, s, v, 0, vehicle_type())
-                if lane_change:
-                    m.lane_change = arms[ai].offsets[other] - arms[ai].offsets[kind]
-                movers.append(m)
-                taken.append((m.group, s, 8.0))
+            if free(group, s):
+                platoon.append(s)
             s -= 6.0 + float(rng.uniform(3.0, 45.0)) / density
+        arrivals: list[int] = []
         rate = density * float(rng.uniform(0.06, 0.16))  # arrivals per second at the far end
         t = float(rng.exponential(1.0 / rate))
         while t < num_steps * dt:
-            r = options[int(rng.integers(len(options)))]
-            movers.append(new(r, net.routes[r].group, 0.0, float(rng.uniform(7.0, 12.0)), int(t / dt) + 1,
-                              vehicle_type()))
+            arrivals.append(int(t / dt) + 1)
             t += float(rng.exponential(1.0 / rate)) + 1.0
+        for s0, spawn in [(x, 0) for x in platoon] + [(0.0, k) for k in arrivals]:
+            ramp = float(rng.uniform(20.0, 35.0))
+            lc_to = s_stop - 5.0 - 0.5 * ramp
+            change = other in arms[ai].offsets and s0 + 0.5 * ramp < lc_to and rng.random() < 0.18
+            target = net.in_routes[(ai, other) if change else (ai, kind)]
+            r = target[int(rng.integers(len(target)))]
+            v = 0.0 if spawn == 0 and red and s_stop - s0 < 40.0 else float(rng.uniform(6.0, 12.0))
+            m = new(r, group, s0, v, spawn, vehicle_type())
+            if change:
+                m.lane_change = arms[ai].offsets[other] - arms[ai].offsets[kind]
+                m.lc_group, m.lc_ramp, m.lc_to = net.routes[r].group, ramp, lc_to
+                m.lc_from = float(rng.uniform(s0 + 0.5 * ramp, lc_to))
+            movers.append(m)
+        taken += [(group, x, 8.0) for x in platoon]
     for (_bi, kind), r in net.out_routes.items():
         if kind == "bike":
             continue
@@ -875,20 +969,22 @@ def _spawn_movers(
         while s < length - 10.0:
             movers.append(new(r, net.routes[r].group, s, float(rng.uniform(7.0, 12.0)), 0, vehicle_type()))
             s += 6.0 + float(rng.uniform(10.0, 60.0)) / density
-    # Cyclists: on bike lanes where there are some, otherwise at the kerb of the outer lane.
+    # Cyclists: on bike lanes where there are some, otherwise at the kerb of the outer lane, in the car queue.
     for _ in range(int(rng.integers(0, 4))):
-        keys = [k for k in net.in_routes if k[1] == "bike"] or [k for k in net.in_routes if k[1] == "outer"]
+        keys = [k for k, o in net.in_routes.items() if k[1] == "bike" and o]
+        keys = keys or [k for k, o in net.in_routes.items() if k[1] == "outer" and o]
         key = keys[int(rng.integers(len(keys)))]
         options = net.in_routes[key]
-        if not options:
-            continue
         r = options[int(rng.integers(len(options)))]
         route = net.routes[r]
-        m = new(r, route.group + 1000, float(rng.uniform(0.0, route.s_stop)), float(rng.uniform(3.0, 6.0)), 0,
-                "cyclist")
+        s0 = float(rng.uniform(0.0, route.s_stop))
+        if not free(route.group, s0):
+            continue
+        m = new(r, route.group, s0, float(rng.uniform(3.0, 6.0)), 0, "cyclist")
         if key[1] == "outer":
             m.lateral = -(0.5 * net.lane_width - 0.8)
         movers.append(m)
+        taken.append((route.group, s0, 8.0))
     return movers
 
 
@@ -933,12 +1029,12 @@ def _simulate_agents(
     arms = net.arms
     lights = _light_states(rng, np.arange(num_steps) * dt, arms)
     movers = _spawn_movers(rng, net, lights, num_steps, current_step, dt)
-    s_hist, active = _run_idm(movers, net, lights, num_steps, dt)
+    s_hist, active, switch = _run_idm(movers, net, lights, num_steps, dt)
     raws: list[_Raw] = []
     for i, m in enumerate(movers):
         if not active[:, i].any():
             continue
-        xy, heading = _mover_states(m, net, s_hist[:, i], rng)
+        xy, heading = _mover_states(m, net, s_hist[:, i], float(switch[i]), rng)
         raws.append(_Raw(m.object_type, xy, heading, m.size, active[:, i].copy(), m.role))
 
     # Pedestrians: across the crosswalks (then along the sidewalk), and along sidewalks.
@@ -964,14 +1060,25 @@ def _simulate_agents(
     for arm in arms:
         if not arm.parking:
             continue
-        for _ in range(int(rng.integers(0, 3))):
-            side = 1.0 if rng.random() < 0.5 else -1.0
+        for side in (1.0, -1.0):
             lat = side * (arm.offsets["outer"] + 0.5 * net.lane_width + 1.1)
-            r = float(rng.uniform(net.r_stop + 10.0, arm.length - 10.0))
-            xy = np.repeat((r * arm.u + lat * arm.n)[None], num_steps, axis=0)
-            ang = arm.angle + (math.pi if side > 0 else 0.0)
-            raws.append(_Raw("vehicle", xy, np.full(num_steps, ang), _size(rng, "vehicle"),
-                             np.ones(num_steps, bool), static=True))
+            r = net.r_stop + float(rng.uniform(5.0, 60.0))
+            for _ in range(int(rng.integers(0, 3))):
+                if r > arm.length - 8.0:
+                    break
+                xy = np.repeat((r * arm.u + lat * arm.n)[None], num_steps, axis=0)
+                ang = arm.angle + (math.pi if side > 0 else 0.0)
+                raws.append(
+                    _Raw(
+                        "vehicle",
+                        xy,
+                        np.full(num_steps, ang),
+                        _size(rng, "vehicle"),
+                        np.ones(num_steps, bool),
+                        static=True,
+                    )
+                )
+                r += float(rng.uniform(7.0, 40.0))
     kinds = ["static", "background", "riderless_bicycle", "construction", "unknown"]
     for _ in range(int(rng.poisson(5.0))):
         arm = arms[int(rng.integers(len(arms)))]
@@ -979,8 +1086,16 @@ def _simulate_agents(
         lat = (arm.hw + float(rng.uniform(0.3, 5.0))) * (1.0 if rng.random() < 0.5 else -1.0)
         r = float(rng.uniform(net.r_stop, arm.length - 5.0))
         xy = np.repeat((r * arm.u + lat * arm.n)[None], num_steps, axis=0)
-        raws.append(_Raw(otype, xy, np.full(num_steps, float(rng.uniform(-math.pi, math.pi))), _size(rng, otype),
-                         np.ones(num_steps, bool), static=True))
+        raws.append(
+            _Raw(
+                otype,
+                xy,
+                np.full(num_steps, float(rng.uniform(-math.pi, math.pi))),
+                _size(rng, otype),
+                np.ones(num_steps, bool),
+                static=True,
+            )
+        )
     return _observe(rng, raws, ground, num_steps, current_step, dt)
 
 
@@ -1019,7 +1134,7 @@ def _observe(
         valid = np.zeros(num_steps, dtype=bool)
         valid[a:b] = True
         if id(raw) not in motion:  # one raw agent can give several tracks
-            vel = np.zeros_like(raw.xy) if raw.static else np.gradient(raw.xy, dt, axis=0)
+            vel = np.zeros_like(raw.xy) if raw.static else _derivative(raw.xy, dt)
             motion[id(raw)] = (ground.lift(raw.xy), vel, np.angle(np.exp(1j * raw.heading)))
         pos, vel, heading = motion[id(raw)]
         complete = bool(valid.all())
@@ -1070,8 +1185,12 @@ def simulate_scene(seed: int, *, num_steps: int = 110, current_step: int = 49, d
     city = CITIES[int(rng.integers(len(CITIES)))]
     origin = np.array([rng.uniform(-6000.0, 6000.0), rng.uniform(-6000.0, 6000.0), rng.uniform(-20.0, 40.0)])
     ground = _Ground(
-        float(rng.uniform(-0.03, 0.03)), float(rng.uniform(-0.03, 0.03)), float(rng.uniform(0.0, 0.6)),
-        float(rng.uniform(0.005, 0.02)), float(rng.uniform(0.005, 0.02)), float(rng.uniform(0.0, 6.3)),
+        float(rng.uniform(-0.03, 0.03)),
+        float(rng.uniform(-0.03, 0.03)),
+        float(rng.uniform(0.0, 0.6)),
+        float(rng.uniform(0.005, 0.02)),
+        float(rng.uniform(0.005, 0.02)),
+        float(rng.uniform(0.0, 6.3)),
     )
     net = _build_network(rng, ground)
     agents = _simulate_agents(rng, net, ground, num_steps, current_step, dt)

@@ -238,6 +238,7 @@ def convert_split(items: list[Path], out_dir: Path, split: str, config: ConvertC
     else:
         mine_records = [done[i] for i, _ in mine]
         part_manifest = build_manifest(config.dataset, split, config, mine_records, len(mine))
+        part_manifest["complete"] = False  # this part is done, the split is not: `sp-shards merge` joins parts
         part_manifest["part"] = {"index": part_index, "count": parts, "shards_in_split": len(plan)}
         _atomic_write(out_dir / f"manifest.part-{part_index}-of-{parts}.json",
                       json.dumps(part_manifest, indent=2).encode())

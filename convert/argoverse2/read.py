@@ -8,6 +8,7 @@ slice_id). The current step is the last `observed` step and the native length is
 
 from __future__ import annotations
 
+from itertools import chain
 from operator import itemgetter
 from pathlib import Path
 
@@ -83,50 +84,77 @@ def _scalar(table: pa.Table, name: str):  # noqa: ANN202 - any scalar type
 
 
 _XYZ = itemgetter("x", "y", "z")
+_LANE_PARTS = ("centerline", "left_lane_boundary", "right_lane_boundary")
+_LANE_LINKS = (EdgeType.PREDECESSOR, EdgeType.SUCCESSOR, EdgeType.LEFT_NEIGHBOR, EdgeType.RIGHT_NEIGHBOR)
 
 
-def _stack_points(path: Path, polylines: list[tuple[str, list]]) -> list[np.ndarray]:
-    """All polylines' point dicts -> float64 arrays with one numpy conversion (the json's hot loop)."""
-    counts = [len(points) for _, points in polylines]
-    for (what, _), count in zip(polylines, counts):
-        if count == 0:
-            raise SkipScenario("malformed map json", f"{path}: {what} has no points")
-    flat = np.array([_XYZ(p) for _, points in polylines for p in points], dtype=np.float64).reshape(-1, 3)
-    if not np.isfinite(flat).all():
-        row = int(np.flatnonzero(~np.isfinite(flat).all(axis=1))[0])
-        what = polylines[int(np.searchsorted(np.cumsum(counts), row, side="right"))][0]
-        raise SkipScenario("malformed map json", f"{path}: {what} has non-finite coordinates")
-    return np.split(flat, np.cumsum(counts)[:-1])
+def _polyline_label(index: int, lanes: list, crossings: list, areas: list) -> str:
+    """Name the polyline at `index` of the reading order below, for error messages."""
+    if index < 3 * len(lanes):
+        return f"lane {lanes[index // 3].get('id')} {_LANE_PARTS[index % 3]}"
+    index -= 3 * len(lanes)
+    if index < len(crossings):
+        return f"pedestrian crossing {crossings[index].get('id')}"
+    return f"drivable area {areas[index - len(crossings)].get('id')}"
 
 
 def build_map(data: dict, path: Path, origin: np.ndarray, config: ConvertConfig) -> dict[str, np.ndarray]:
-    """Lanes (centerline + both boundaries), crossings, drivable areas, with links by polyline index."""
-    builder = MapBuilder()
-    lanes = list(data["lane_segments"].values())
-    crossings = list(data.get("pedestrian_crossings", {}).values())
-    areas = list(data["drivable_areas"].values())
-    try:
-        polylines: list[tuple[str, list]] = []
-        for lane in lanes:
-            polylines += [(f"lane {lane['id']} {key}", lane[key])
-                          for key in ("centerline", "left_lane_boundary", "right_lane_boundary")]
-        for crossing in crossings:
-            polylines += [(f"crossing {crossing['id']} {key}", crossing[key]) for key in ("edge1", "edge2")]
-        polylines += [(f"drivable area {area['id']}", area["area_boundary"]) for area in areas]
-        arrays = iter(_stack_points(path, polylines))
+    """Lanes (centerline + both boundaries), crossings, drivable areas, with links by polyline index.
 
-        centerline_of: dict[int, int] = {}
-        for lane in lanes:
-            lane_id = int(lane["id"])
-            centerline_of[lane_id] = builder.add(
-                next(arrays), PolylineType.LANE_CENTERLINE, lane_id, lane_type=LaneType[lane["lane_type"]],
-                is_intersection=bool(lane["is_intersection"]))
-            for side, relation in (("left", EdgeType.LEFT_BOUNDARY), ("right", EdgeType.RIGHT_BOUNDARY)):
-                boundary = builder.add(next(arrays), PolylineType.LANE_BOUNDARY, lane_id,
-                                       mark_type=MarkType[lane[f"{side}_lane_mark_type"]])
-                builder.link(centerline_of[lane_id], relation, boundary)
-        for lane in lanes:
-            src = centerline_of[int(lane["id"])]
+    All point dicts are converted with one numpy call, in the final polyline order, because that conversion is
+    the converter's hottest loop.
+    """
+    builder = MapBuilder()
+    try:
+        lanes = list(data["lane_segments"].values())
+        crossings = list(data.get("pedestrian_crossings", {}).values())
+        areas = list(data["drivable_areas"].values())
+        point_lists: list[list] = [lane[part] for lane in lanes for part in _LANE_PARTS]
+        for crossing in crossings:  # one closed outline: edge1 forward, edge2 backward, back to the start
+            edge1, edge2 = crossing["edge1"], crossing["edge2"]
+            point_lists.append(edge1 + edge2[::-1] + edge1[:1])
+        for area in areas:  # closed: first point repeated at the end unless the source already does
+            outline = area["area_boundary"]
+            point_lists.append(outline + outline[:1] if outline and outline[0] != outline[-1] else outline)
+        counts = np.array([len(points) for points in point_lists], dtype=np.int64)
+        if len(counts) and counts.min() == 0:
+            what = _polyline_label(int(np.argmin(counts)), lanes, crossings, areas)
+            raise SkipScenario("malformed map json", f"{path}: {what} has no points")
+        flat = np.array(list(map(_XYZ, chain.from_iterable(point_lists))), dtype=np.float64).reshape(-1, 3)
+        finite = np.isfinite(flat).all(axis=1)
+        if not finite.all():
+            row = int(np.flatnonzero(~finite)[0])
+            what = _polyline_label(int(np.searchsorted(np.cumsum(counts), row, side="right")), lanes, crossings,
+                                   areas)
+            raise SkipScenario("malformed map json", f"{path}: {what} has non-finite coordinates")
+
+        lane_ids = np.array([int(lane["id"]) for lane in lanes], dtype=np.int64)
+        num_lanes = len(lanes)
+        types = np.tile(np.array([PolylineType.LANE_CENTERLINE, PolylineType.LANE_BOUNDARY,
+                                  PolylineType.LANE_BOUNDARY], dtype=np.uint8), num_lanes)
+        lane_type = np.zeros(3 * num_lanes, dtype=np.uint8)
+        lane_type[0::3] = [LaneType[lane["lane_type"]] for lane in lanes]
+        mark_type = np.zeros(3 * num_lanes, dtype=np.uint8)
+        mark_type[1::3] = [MarkType[lane["left_lane_mark_type"]] for lane in lanes]
+        mark_type[2::3] = [MarkType[lane["right_lane_mark_type"]] for lane in lanes]
+        is_intersection = np.zeros(3 * num_lanes, dtype=bool)
+        is_intersection[0::3] = [bool(lane["is_intersection"]) for lane in lanes]
+        lane_points = int(counts[: 3 * num_lanes].sum())
+        builder.extend(flat[:lane_points], counts[: 3 * num_lanes], types, np.repeat(lane_ids, 3),
+                       lane_type=lane_type, mark_type=mark_type, is_intersection=is_intersection)
+        crossing_points = int(counts[3 * num_lanes: 3 * num_lanes + len(crossings)].sum())
+        builder.extend(flat[lane_points: lane_points + crossing_points],
+                       counts[3 * num_lanes: 3 * num_lanes + len(crossings)], PolylineType.CROSSWALK,
+                       [int(c["id"]) for c in crossings])
+        builder.extend(flat[lane_points + crossing_points:], counts[3 * num_lanes + len(crossings):],
+                       PolylineType.DRIVABLE_AREA, [int(a["id"]) for a in areas])
+
+        centerlines = 3 * np.arange(num_lanes)
+        builder.link(centerlines, EdgeType.LEFT_BOUNDARY, centerlines + 1)
+        builder.link(centerlines, EdgeType.RIGHT_BOUNDARY, centerlines + 2)
+        centerline_of = {int(lane_id): 3 * i for i, lane_id in enumerate(lane_ids.tolist())}
+        links: dict[EdgeType, tuple[list[int], list[int]]] = {r: ([], []) for r in _LANE_LINKS}
+        for lane, src in zip(lanes, centerlines.tolist()):
             targets = [(EdgeType.PREDECESSOR, t) for t in lane["predecessors"]]
             targets += [(EdgeType.SUCCESSOR, t) for t in lane["successors"]]
             for relation, key in ((EdgeType.LEFT_NEIGHBOR, "left_neighbor_id"),
@@ -134,20 +162,14 @@ def build_map(data: dict, path: Path, origin: np.ndarray, config: ConvertConfig)
                 if lane.get(key) is not None:
                     targets.append((relation, lane[key]))
             for relation, target in targets:
-                if int(target) in centerline_of:
-                    builder.link(src, relation, centerline_of[int(target)])
-                else:
+                dst = centerline_of.get(int(target))
+                if dst is None:
                     builder.link_external(src, relation, int(target))
-        for crossing in crossings:
-            edge1, edge2 = next(arrays), next(arrays)
-            # Closed outline: edge1 forward, edge2 backward, back to the start.
-            builder.add(np.concatenate([edge1, edge2[::-1], edge1[:1]]), PolylineType.CROSSWALK,
-                        int(crossing["id"]))
-        for area in areas:
-            outline = next(arrays)
-            if not np.array_equal(outline[0], outline[-1]):
-                outline = np.concatenate([outline, outline[:1]])
-            builder.add(outline, PolylineType.DRIVABLE_AREA, int(area["id"]))
+                else:
+                    links[relation][0].append(src)
+                    links[relation][1].append(dst)
+        for relation, (srcs, dsts) in links.items():
+            builder.link(np.array(srcs, dtype=np.int64), relation, np.array(dsts, dtype=np.int64))
     except SkipScenario:
         raise
     except (KeyError, TypeError, ValueError, AttributeError) as exc:
@@ -194,10 +216,10 @@ def read_scenario(scenario_dir: Path, split: str, config: ConvertConfig) -> tupl
 
     num_tracks = len(track_ids)
     flat = row_track.astype(np.int64) * num_native + step
-    if len(np.unique(flat)) != len(flat):
-        raise SkipScenario("duplicate states", f"{parquet_path}: a track has two rows for one timestep")
     valid = np.zeros(num_tracks * num_native, dtype=bool)
     valid[flat] = True
+    if int(valid.sum()) != len(flat):  # fewer cells than rows: some track has two rows for one step
+        raise SkipScenario("duplicate states", f"{parquet_path}: a track has two rows for one timestep")
     valid = valid.reshape(num_tracks, num_native)
 
     focal_id = str(_scalar(table, "focal_track_id"))

@@ -23,21 +23,15 @@ import json
 import uuid
 import warnings
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import pandas as pd
-from av2.datasets.motion_forecasting.data_schema import (
-    ArgoverseScenario,
-    ObjectState,
-    ObjectType,
-    Track,
-    TrackCategory,
-)
-from av2.datasets.motion_forecasting.scenario_serialization import serialize_argoverse_scenario_parquet
+from smartpretrain.convert.synthetic import Scene, simulate_scene
 from tqdm import tqdm
 
-from smartpretrain.convert.synthetic import Scene, simulate_scene
+if TYPE_CHECKING:
+    from av2.datasets.motion_forecasting.data_schema import ArgoverseScenario
 
 __all__ = [
     "map_archive",
@@ -72,8 +66,27 @@ def _bookkeeping(scene: Scene) -> tuple[int, np.uint64 | None, str | None]:
     return start_ns, None, None
 
 
+def _require_av2() -> None:
+    """av2 is an optional dependency (the `test` extra); say how to get it instead of a bare ImportError."""
+    try:
+        import av2  # noqa: F401
+    except ImportError as err:  # pragma: no cover - depends on the environment
+        raise ImportError("writing AV2 files needs the av2 package: pip install 'av2>=0.3'") from err
+
+
 def to_argoverse_scenario(scene: Scene, *, split: str = "train") -> ArgoverseScenario:
     """Build av2's `ArgoverseScenario` (world coordinates, av2 enums; history only for the test split)."""
+    _require_av2()
+    from av2.datasets.motion_forecasting.data_schema import (
+        ArgoverseScenario,
+        ObjectState,
+        ObjectType,
+        Track,
+        TrackCategory,
+    )
+
+    if split not in ("train", "val", "test"):
+        raise ValueError(f"unknown AV2 split {split!r}: expected train, val or test")
     start_ns, map_id, slice_id = _bookkeeping(scene)
     step_ns = int(round(scene.dt * 1e9))
     timestamps = start_ns + np.arange(scene.num_steps, dtype=np.int64) * step_ns
@@ -158,6 +171,8 @@ def _serialize(path: Path, scenario: ArgoverseScenario) -> None:
     `large_string`; the real AV2 files have `string`. Turning inference off restores the real column types (and
     runs ~2.5x faster). pandas 4 drops the option; then the file keeps `large_string`, which readers must accept.
     """
+    from av2.datasets.motion_forecasting.scenario_serialization import serialize_argoverse_scenario_parquet
+
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message=".*infer_string.*")
         with contextlib.ExitStack() as stack:
@@ -181,9 +196,9 @@ def write_scenario(scene: Scene, split_dir: Path, *, split: str = "train") -> Pa
 def write_sample(
     out_dir: Path, num_scenarios: int, seed: int, *, split: str = "train", progress: bool = True
 ) -> list[Path]:
-    """Simulate and write `num_scenarios` scenarios under `out_dir/<split>/`, like an AV2 split folder."""
-    split_dir = Path(out_dir) / split
+    """Simulate and write `num_scenarios` scenario folders directly under `out_dir` (a split folder, e.g.
+    `.../argoverse2/train`); `split` decides the content (`test`: history only). Returns the folders in order."""
     return [
-        write_scenario(simulate_scene(scenario_seed(seed, i)), split_dir, split=split)
+        write_scenario(simulate_scene(scenario_seed(seed, i)), Path(out_dir), split=split)
         for i in tqdm(range(num_scenarios), desc=f"av2 {split}", unit="scenario", disable=not progress)
     ]

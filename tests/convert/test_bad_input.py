@@ -10,7 +10,6 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 from conftest import av2_files
-
 from smartpretrain.schema.shards import iter_scenarios
 
 

@@ -14,7 +14,6 @@ from pathlib import Path
 
 import pytest
 from conftest import copy_id, sha256
-
 from smartpretrain.convert.config import ConvertConfig
 from smartpretrain.schema import decode
 

@@ -11,7 +11,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from smartpretrain.convert.argoverse2.discover import discover
 from smartpretrain.convert.config import ConvertConfig
 from smartpretrain.convert.writer import convert_split

@@ -8,7 +8,6 @@ from pathlib import Path
 
 import pytest
 from conftest import copy_id
-
 from smartpretrain.schema import ARRAY_FIELDS, SCHEMA_VERSION
 
 NUM_SCENARIOS = 6
