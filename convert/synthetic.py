@@ -13,7 +13,7 @@ large world coordinates like the real data. Everything is drawn from one `numpy.
 so a seed fixes the scene. Horizons and dt come only from the arguments of `simulate_scene`.
 
 Measured on the 2-core dev box (shared with other jobs), best of 3 per scene over 60 scenes of 110 steps and
-~45 agents: median 19 ms, p90 24 ms per scene on one core (tests/convert/test_synthetic.py keeps a loose guard).
+~45 agents: median 19 ms, p90 24 ms per scene on one core.
 
 Known simplifications: agents only follow agents of their own approach lane (plus left turns that give way to
 oncoming traffic, and merges that wait for a gap), so vehicles from different approaches can rarely overlap

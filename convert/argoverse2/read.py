@@ -79,8 +79,13 @@ def _read_map_json(path: Path) -> dict:
     return data
 
 
-def _scalar(table: pa.Table, name: str):  # noqa: ANN202 - any scalar type
-    return table.column(name)[0].as_py()
+_SCALAR_COLUMNS = ("scenario_id", "num_timestamps", "start_timestamp", "end_timestamp", "focal_track_id", "city")
+
+
+def _scalars(table: pa.Table) -> dict:
+    """Per-scenario columns (constant down the table) from the first row, in one conversion."""
+    names = [c for c in _SCALAR_COLUMNS + OPTIONAL_COLUMNS if c in table.column_names]
+    return table.select(names).slice(0, 1).to_pylist()[0]
 
 
 _XYZ = itemgetter("x", "y", "z")
@@ -183,9 +188,10 @@ def read_scenario(scenario_dir: Path, split: str, config: ConvertConfig) -> tupl
     table = _read_table(parquet_path)
     map_data = _read_map_json(map_path)
 
-    scenario_id = str(_scalar(table, "scenario_id"))
-    num_timestamps = int(_scalar(table, "num_timestamps"))
-    start_ns, end_ns = float(_scalar(table, "start_timestamp")), float(_scalar(table, "end_timestamp"))
+    scalars = _scalars(table)
+    scenario_id = str(scalars["scenario_id"])
+    num_timestamps = int(scalars["num_timestamps"])
+    start_ns, end_ns = float(scalars["start_timestamp"]), float(scalars["end_timestamp"])
     if num_timestamps < 2:
         raise SkipScenario("too few timestamps", f"{parquet_path}: num_timestamps={num_timestamps}")
     dt = (end_ns - start_ns) / (num_timestamps - 1) / 1e9
@@ -222,7 +228,7 @@ def read_scenario(scenario_dir: Path, split: str, config: ConvertConfig) -> tupl
         raise SkipScenario("duplicate states", f"{parquet_path}: a track has two rows for one timestep")
     valid = valid.reshape(num_tracks, num_native)
 
-    focal_id = str(_scalar(table, "focal_track_id"))
+    focal_id = str(scalars["focal_track_id"])
     if focal_id not in track_ids:
         raise SkipScenario("focal track missing", f"{parquet_path}: focal_track_id {focal_id} not among tracks")
     focal = track_ids.index(focal_id)
@@ -267,11 +273,9 @@ def read_scenario(scenario_dir: Path, split: str, config: ConvertConfig) -> tupl
 
     map_arrays = build_map(map_data, map_path, origin, config)
     attributes = {"focal_track_id": focal_id, "parquet_columns": str(table.num_columns)}
-    map_id = ""
-    if "map_id" in table.column_names:
-        map_id = str(_scalar(table, "map_id"))
-    if "slice_id" in table.column_names:
-        attributes["slice_id"] = str(_scalar(table, "slice_id"))
+    map_id = "" if scalars.get("map_id") is None else str(scalars["map_id"])
+    if scalars.get("slice_id") is not None:
+        attributes["slice_id"] = str(scalars["slice_id"])
 
     scenario = Scenario(
         schema_version=SCHEMA_VERSION,
@@ -279,7 +283,7 @@ def read_scenario(scenario_dir: Path, split: str, config: ConvertConfig) -> tupl
         source_version="av2-motion-forecasting",
         split=split,
         scenario_id=scenario_id,
-        city=str(_scalar(table, "city")),
+        city=str(scalars["city"]),
         map_id=map_id,
         dt=NATIVE_DT_S,
         num_native_steps=num_native,

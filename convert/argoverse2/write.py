@@ -27,8 +27,9 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import pandas as pd
-from smartpretrain.convert.synthetic import Scene, simulate_scene
 from tqdm import tqdm
+
+from ..synthetic import Scene, simulate_scene
 
 if TYPE_CHECKING:
     from av2.datasets.motion_forecasting.data_schema import ArgoverseScenario
