@@ -39,6 +39,10 @@ _ENUM_FIELDS = {
 }
 
 
+_ENUM_LIMITS = {name: (enum, max(enum)) for name, enum in _ENUM_FIELDS.items()}
+assert all(sorted(enum) == list(range(len(enum))) for enum in _ENUM_FIELDS.values()), "enums must be 0..n-1"
+
+
 class ValidationError(ValueError):
     """The scenario breaks one or more schema invariants; `problems` lists them all."""
 
@@ -153,9 +157,9 @@ def _check_map(s: Scenario, problems: list[str]) -> None:
 
 
 def _check_enums(s: Scenario, problems: list[str]) -> None:
-    for name, enum in _ENUM_FIELDS.items():
+    for name, (enum, top) in _ENUM_LIMITS.items():  # every enum is 0..top without gaps: a max check suffices
         value = getattr(s, name)
-        if value.size and not np.isin(value, [int(m) for m in enum]).all():
+        if value.size and int(value.max()) > top:
             problems.append(f"{name} has values outside {enum.__name__}")
 
 

@@ -31,6 +31,7 @@ from ...schema import (
 )
 from ..config import ConvertConfig
 from ..errors import SkipScenario
+from ..gc_pause import gc_paused
 from ..map_builder import MapBuilder
 from ..tracks import TrackStats, select_tracks
 
@@ -184,6 +185,11 @@ def build_map(data: dict, path: Path, origin: np.ndarray, config: ConvertConfig)
 
 def read_scenario(scenario_dir: Path, split: str, config: ConvertConfig) -> tuple[Scenario, TrackStats]:
     """Convert one scenario folder; raises SkipScenario with a reason for anything unusable."""
+    with gc_paused():
+        return _read_scenario(scenario_dir, split, config)
+
+
+def _read_scenario(scenario_dir: Path, split: str, config: ConvertConfig) -> tuple[Scenario, TrackStats]:
     parquet_path, map_path = scenario_files(scenario_dir)
     table = _read_table(parquet_path)
     map_data = _read_map_json(map_path)
@@ -200,7 +206,7 @@ def read_scenario(scenario_dir: Path, split: str, config: ConvertConfig) -> tupl
 
     track_codes = pc.dictionary_encode(table.column("track_id")).combine_chunks()
     track_ids = track_codes.dictionary.to_pylist()
-    row_track = track_codes.indices.to_numpy()
+    row_track = np.asarray(track_codes.indices)  # Array.to_numpy() costs ~4 ms here, np.asarray ~0.1
     step = table.column("timestep").to_numpy()
     observed = table.column("observed").to_numpy(zero_copy_only=False)
     columns = {c: table.column(c).to_numpy() for c in ("position_x", "position_y", "heading", "velocity_x",
