@@ -114,14 +114,19 @@ def resample_polylines(points: np.ndarray, offsets: np.ndarray, spacing: float,
     single = offsets[:-1][np.diff(offsets) == 1]
     starts = np.concatenate([b[:-1][same], single])
     ends = np.concatenate([b[1:][same], single])
+    order = np.argsort(starts, kind="stable")
+    starts, ends = starts[order], ends[order]
     done_starts, done_counts, done_points = [], [], []
     while len(starts):
         counts = ends - starts + 1
         index = _ranges(starts, ends)
         piece_offsets = np.concatenate([[0], np.cumsum(counts)])
         out, out_offsets, vertex_dev = _resample_uniform(np.take(points, index, axis=0), piece_offsets, spacing)
-        piece_of = np.repeat(np.arange(len(counts)), counts)
         far = vertex_dev > tolerance
+        if not done_points and not far.any():  # the common case: one pass, pieces already in order
+            done_starts, done_counts, done_points = [starts], [np.diff(out_offsets)], [out]
+            break
+        piece_of = np.repeat(np.arange(len(counts)), counts)
         redo = np.zeros(len(counts), dtype=bool)
         redo[piece_of[far]] = True
         keep = ~redo
@@ -134,13 +139,16 @@ def resample_polylines(points: np.ndarray, offsets: np.ndarray, spacing: float,
         starts, ends = index[cut[:-1]][same], index[cut[1:]][same]
     starts = np.concatenate(done_starts)
     counts = np.concatenate(done_counts)
-    stored = np.concatenate(done_points)
-    order = np.argsort(starts, kind="stable")
-    stored_offsets = np.concatenate([[0], np.cumsum(counts)])
-    out = stored[_ranges(stored_offsets[:-1][order], stored_offsets[1:][order] - 1)]
-    starts, counts = starts[order], counts[order]
+    out = np.concatenate(done_points)
+    if len(done_points) > 1:  # pieces redone in later passes: put every piece back in source order
+        order = np.argsort(starts, kind="stable")
+        stored_offsets = np.concatenate([[0], np.cumsum(counts)])
+        out = out[_ranges(stored_offsets[:-1][order], stored_offsets[1:][order] - 1)]
+        starts, counts = starts[order], counts[order]
     # Join the pieces of each polyline: a piece that does not start its polyline repeats its predecessor's end.
-    starts_line = np.isin(starts, offsets[:-1])
+    is_line_start = np.zeros(len(points), dtype=bool)
+    is_line_start[offsets[:-1]] = True
+    starts_line = is_line_start[starts]
     keep = np.ones(len(out), dtype=bool)
     keep[np.concatenate([[0], np.cumsum(counts)[:-1]])[~starts_line]] = False
     per_line = np.bincount(line_of[starts], weights=counts - (~starts_line), minlength=num_lines)

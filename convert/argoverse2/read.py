@@ -126,7 +126,9 @@ def build_map(data: dict, path: Path, origin: np.ndarray, config: ConvertConfig)
         if len(counts) and counts.min() == 0:
             what = _polyline_label(int(np.argmin(counts)), lanes, crossings, areas)
             raise SkipScenario("malformed map json", f"{path}: {what} has no points")
-        flat = np.array(list(map(_XYZ, chain.from_iterable(point_lists))), dtype=np.float64).reshape(-1, 3)
+        # A flat float stream into fromiter: ~2x faster than np.array over a list of (x, y, z) tuples.
+        flat = np.fromiter(chain.from_iterable(map(_XYZ, chain.from_iterable(point_lists))), dtype=np.float64,
+                           count=3 * int(counts.sum())).reshape(-1, 3)
         finite = np.isfinite(flat).all(axis=1)
         if not finite.all():
             row = int(np.flatnonzero(~finite)[0])
