@@ -1,14 +1,12 @@
 """Make N distinct Argoverse 2 scenario folders from a few samples, for benchmarks.
 
-The real AV2 samples under /work/shared/data/real/argoverse2 are few (and may not be redistributed, so they
-never go into the repository): this takes them round-robin (train and test together, in sorted order) and
-writes each copy as `<dest>/<new_id>/scenario_<new_id>.parquet` + `log_map_archive_<new_id>.json`. The parquet
-is rewritten with pyarrow so that its `scenario_id` column holds the new id (a uuid5, deterministic in the
-source id and the copy number); everything else (columns, schema metadata, compression) is kept. The map json
+The real AV2 samples under ../shared/data/real/argoverse2 (beside the repository) are few and may not be
+redistributed, so they never go into the repository. This takes them round-robin (train and test together, in
+sorted order) and writes each copy as `<dest>/<new_id>/scenario_<new_id>.parquet` + `log_map_archive_<new_id>.json`.
+The parquet is rewritten with pyarrow so that its `scenario_id` column holds the new id (a uuid5, deterministic in
+the source id and the copy number); everything else (columns, schema metadata, compression) is kept. The map json
 is copied unchanged, under the new name. `source` may also be a folder of generated AV2 scenarios in the same
 layout (`<id>/` folders directly or one level down, one folder per split).
-
-    .venv/bin/python bench/av2_copies.py /tmp/av2-copies --n 200
 """
 
 from __future__ import annotations
@@ -22,7 +20,7 @@ from pathlib import Path
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-REAL_SAMPLES = Path("/work/shared/data/real/argoverse2")
+REAL_SAMPLES = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "real" / "argoverse2"
 NAMESPACE = uuid.uuid5(uuid.NAMESPACE_URL, "smartpretrain/bench/av2_copies")
 
 
