@@ -41,7 +41,7 @@ def _convert(dataset: str, src: Path, out: Path, split: str | None, config: Conv
     fmt = get_format(dataset)
     try:
         splits = fmt.discover(src, split)
-    except (FileNotFoundError, ValueError) as exc:
+    except (FileNotFoundError, ValueError, OSError) as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2) from exc
     part_tuple = parse_part(part)
@@ -55,32 +55,93 @@ def _convert(dataset: str, src: Path, out: Path, split: str | None, config: Conv
         typer.echo(format_summary(result))
 
 
+_OUT_HELP = "Output root; shards go to OUT/<dataset>/<split>/."
+_SPLIT_HELP = "Split name when SRC is one split folder (default: the folder's name)."
+_SPACING_HELP = "Resample every map polyline to this spacing, metres (shape kept within 5 cm)."
+_HORIZON_HELP = "Pad every trajectory to this many steps (one T for every dataset, so shard sets mix)."
+_TRACKS_HELP = ("'complete': keep only tracks valid on every native step (plus the focal/ego/scored ones), "
+                "for pre-training; 'all': keep every track.")
+_PART_HELP = "i/n (0 <= i < n): convert only shards whose index % n == i, for job arrays."
+
+
+def _config(dataset: str, *, codec: str, **options: object) -> ConvertConfig:
+    if codec not in CODECS:
+        raise typer.BadParameter(f"--codec must be one of {', '.join(CODECS)}")
+    try:
+        return ConvertConfig(dataset, codec=codec, **options)
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc)) from exc
+
+
 @app.command("argoverse2")
 def argoverse2(
     src: Path = typer.Argument(..., help="An AV2 split folder of <id>/scenario_<id>.parquet + "
                                          "log_map_archive_<id>.json, or a folder of split folders.",
                                exists=True, file_okay=False),
-    out: Path = typer.Option(Path("shards"), "--out", "-o", help="Output root; shards go to OUT/argoverse2/<split>/."),
-    split: str = typer.Option(None, help="Split name when SRC is one split folder (default: the folder's name)."),
-    map_spacing: float = typer.Option(1.0, help="Resample every map polyline to this spacing, metres."),
-    horizon: int = typer.Option(110, help="Pad every trajectory to this many steps (>= the native 110)."),
-    tracks: str = typer.Option("complete", help="'complete': keep only tracks valid on every native step "
-                                                "(plus focal and AV), for pre-training; 'all': keep every track."),
+    out: Path = typer.Option(Path("shards"), "--out", "-o", help=_OUT_HELP),
+    split: str = typer.Option(None, help=_SPLIT_HELP),
+    map_spacing: float = typer.Option(1.0, help=_SPACING_HELP),
+    horizon: int = typer.Option(110, help=_HORIZON_HELP),
+    tracks: str = typer.Option("complete", help=_TRACKS_HELP),
     shard_size: int = typer.Option(256, help="Scenarios per shard."),
     workers: int = typer.Option(1, help="Processes; each converts whole shards."),
-    part: str = typer.Option("0/1", help="i/n: convert only shards with index % n == i (for job arrays)."),
+    part: str = typer.Option("0/1", help=_PART_HELP),
     codec: str = typer.Option(DEFAULT_CODEC, help=f"Array compression: {', '.join(CODECS)}."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
 ) -> None:
-    """Convert Argoverse 2 motion-forecasting scenarios."""
-    try:
-        config = ConvertConfig("argoverse2", map_spacing_m=map_spacing, horizon=horizon, track_filter=tracks,
-                               shard_size=shard_size, codec=codec)
-    except ValueError as exc:
-        raise typer.BadParameter(str(exc)) from exc
-    if codec not in CODECS:
-        raise typer.BadParameter(f"--codec must be one of {', '.join(CODECS)}")
+    """Convert Argoverse 2 motion-forecasting scenarios (110 steps at 10 Hz; 50 in the test split)."""
+    config = _config("argoverse2", map_spacing_m=map_spacing, horizon=horizon, track_filter=tracks,
+                     shard_size=shard_size, codec=codec)
     _convert("argoverse2", src, out, split, config, workers, part, quiet)
+
+
+@app.command("argoverse1")
+def argoverse1(
+    src: Path = typer.Argument(..., help="An AV1 split folder of <seq>.csv files (or its data/ folder), or a "
+                                         "folder of split folders.", exists=True, file_okay=False),
+    map_dir: Path = typer.Option(..., "--map-dir", help="Folder with the city vector maps "
+                                 "(pruned_argoverse_MIA_10316_vector_map.xml, pruned_argoverse_PIT_10314_...).",
+                                 exists=True, file_okay=False),
+    out: Path = typer.Option(Path("shards"), "--out", "-o", help=_OUT_HELP),
+    split: str = typer.Option(None, help=_SPLIT_HELP),
+    map_radius: float = typer.Option(100.0, help="Keep lanes within this many metres of any agent position."),
+    map_spacing: float = typer.Option(1.0, help=_SPACING_HELP),
+    horizon: int = typer.Option(110, help=_HORIZON_HELP),
+    tracks: str = typer.Option("complete", help=_TRACKS_HELP),
+    shard_size: int = typer.Option(256, help="Scenarios per shard."),
+    workers: int = typer.Option(1, help="Processes; each converts whole shards."),
+    part: str = typer.Option("0/1", help=_PART_HELP),
+    codec: str = typer.Option(DEFAULT_CODEC, help=f"Array compression: {', '.join(CODECS)}."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
+) -> None:
+    """Convert Argoverse 1 forecasting sequences (50 steps at 10 Hz; 20 in test_obs) with cropped city maps."""
+    from .argoverse1.city_map import map_fingerprint
+
+    config = _config("argoverse1", map_spacing_m=map_spacing, horizon=horizon, track_filter=tracks,
+                     shard_size=shard_size, codec=codec, map_radius_m=map_radius, map_dir=str(map_dir),
+                     map_fingerprint=map_fingerprint(map_dir))
+    _convert("argoverse1", src, out, split, config, workers, part, quiet)
+
+
+@app.command("waymo")
+def waymo(
+    src: Path = typer.Argument(..., help="A folder of TFRecord files of Scenario protos (or one file), or a "
+                                         "folder of split folders.", exists=True),
+    out: Path = typer.Option(Path("shards"), "--out", "-o", help=_OUT_HELP),
+    split: str = typer.Option(None, help=_SPLIT_HELP),
+    map_spacing: float = typer.Option(1.0, help=_SPACING_HELP),
+    horizon: int = typer.Option(110, help=_HORIZON_HELP),
+    tracks: str = typer.Option("complete", help=_TRACKS_HELP),
+    shard_size: int = typer.Option(256, help="Scenarios per shard."),
+    workers: int = typer.Option(1, help="Processes; each converts whole shards."),
+    part: str = typer.Option("0/1", help=_PART_HELP),
+    codec: str = typer.Option(DEFAULT_CODEC, help=f"Array compression: {', '.join(CODECS)}."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
+) -> None:
+    """Convert Waymo Open Motion scenarios (91 steps at 10 Hz; 11 in the test split)."""
+    config = _config("waymo", map_spacing_m=map_spacing, horizon=horizon, track_filter=tracks,
+                     shard_size=shard_size, codec=codec)
+    _convert("waymo", src, out, split, config, workers, part, quiet)
 
 
 @sample_app.command("argoverse2")
@@ -100,3 +161,33 @@ def sample_argoverse2(
 
 if __name__ == "__main__":
     app()
+
+
+@sample_app.command("argoverse1")
+def sample_argoverse1(
+    out: Path = typer.Option(..., "--out", "-o", help="Folder to write <split>/data/<seq>.csv and maps/ into."),
+    scenarios: int = typer.Option(20, help="Number of sequences."),
+    seed: int = typer.Option(0, help="Random seed; the same seed writes the same files."),
+    split: str = typer.Option("train", help="Split to write ('test_obs' writes the 20 observed steps only)."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
+) -> None:
+    """Simulate traffic scenes and write AV1 CSVs plus the city vector maps (argoverse-api XML) they lie in."""
+    from .argoverse1.write import write_sample
+
+    paths = write_sample(out, scenarios, seed, split=split, progress=not quiet)
+    typer.echo(f"wrote {len(paths)} Argoverse 1 sequences to {out / split} and city maps to {out / 'maps'}")
+
+
+@sample_app.command("waymo")
+def sample_waymo(
+    out: Path = typer.Option(..., "--out", "-o", help="Folder to write <split>/*.tfrecord into."),
+    scenarios: int = typer.Option(20, help="Number of scenarios."),
+    seed: int = typer.Option(0, help="Random seed; the same seed writes the same files."),
+    split: str = typer.Option("training", help="Split to write ('testing' writes the 11 history steps only)."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
+) -> None:
+    """Simulate traffic scenes and write them as WOMD TFRecords of Scenario protos."""
+    from .waymo.write import write_sample
+
+    paths = write_sample(out / split, scenarios, seed, split=split, progress=not quiet)
+    typer.echo(f"wrote {scenarios} Waymo scenarios in {len(paths)} TFRecord file(s) to {out / split}")

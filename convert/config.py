@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import json
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from functools import cached_property
 
 from ..schema import DEFAULT_CODEC, SCHEMA_VERSION
@@ -24,6 +24,12 @@ class ConvertConfig:
     track_filter: str = "complete"
     shard_size: int = 256
     codec: str = DEFAULT_CODEC
+    # Dataset-specific (None where a format has no such notion). AV1 crops its city maps to this radius.
+    map_radius_m: float | None = None
+    # Where external maps live (AV1): a path, so not part of the recipe; `map_fingerprint` (file names and sizes,
+    # set by the caller) is, because other maps give other bytes.
+    map_dir: str | None = field(default=None, compare=False)
+    map_fingerprint: str = ""
 
     def __post_init__(self) -> None:
         if self.track_filter not in TRACK_POLICIES:
@@ -34,7 +40,8 @@ class ConvertConfig:
             raise ValueError("--horizon and --shard-size must be >= 1")
 
     def as_dict(self) -> dict:
-        return {**asdict(self), "converter_version": CONVERTER_VERSION, "schema_version": SCHEMA_VERSION}
+        recipe = {k: v for k, v in asdict(self).items() if k != "map_dir"}
+        return {**recipe, "converter_version": CONVERTER_VERSION, "schema_version": SCHEMA_VERSION}
 
     @cached_property
     def _digest(self) -> str:

@@ -13,20 +13,29 @@ from ..schema import Scenario
 from .config import ConvertConfig
 from .tracks import TrackStats
 
-Reader = Callable[[Path, str, ConvertConfig], tuple[Scenario, TrackStats]]
+# A reader takes one input item (a path, or "path#record" for formats with many scenarios per file).
+Reader = Callable[[str, str, ConvertConfig], tuple[Scenario, TrackStats]]
+DATASETS = ("argoverse1", "argoverse2", "waymo")
 
 
 @dataclass(frozen=True)
 class NativeFormat:
     name: str
-    discover: Callable[..., dict[str, list[Path]]]
+    discover: Callable[..., dict[str, list[str | Path]]]
     read: Reader
 
 
 def get_format(name: str) -> NativeFormat:
+    """Import only the format asked for: each pulls its own parsers (pyarrow, polars, protobuf)."""
     if name == "argoverse2":
         from .argoverse2.discover import discover
         from .argoverse2.read import read_scenario
-
-        return NativeFormat(name, discover, read_scenario)
-    raise KeyError(f"unknown dataset {name!r}; known: argoverse2")
+    elif name == "argoverse1":
+        from .argoverse1.discover import discover
+        from .argoverse1.read import read_scenario
+    elif name == "waymo":
+        from .waymo.discover import discover
+        from .waymo.read import read_scenario
+    else:
+        raise KeyError(f"unknown dataset {name!r}; known: {', '.join(DATASETS)}")
+    return NativeFormat(name, discover, read_scenario)

@@ -55,7 +55,8 @@ class ShardTask:
     config: ConvertConfig
 
 
-def plan_shards(items: list[Path], shard_size: int) -> list[tuple[int, tuple[str, ...]]]:
+def plan_shards(items: list[str | Path], shard_size: int) -> list[tuple[int, tuple[str, ...]]]:
+    """Fixed slices of the sorted inputs (formats make item strings sort in source order, e.g. zero-padded)."""
     ordered = sorted(str(p) for p in items)
     return [(i // shard_size, tuple(ordered[i:i + shard_size])) for i in range(0, len(ordered), shard_size)]
 
@@ -99,7 +100,7 @@ def convert_shard(task: ShardTask) -> dict:
     keys: set[str] = set()
     for item in task.items:
         try:
-            scenario, scenario_stats = fmt.read(Path(item), task.split, task.config)
+            scenario, scenario_stats = fmt.read(item, task.split, task.config)
             validate(scenario)
             key = shard_key(scenario.dataset, task.split, scenario.scenario_id)
             if key in keys:
@@ -207,7 +208,7 @@ def _run(tasks: list[ShardTask], workers: int) -> Iterator[dict]:
         yield from pool.map(convert_shard, tasks, chunksize=1)
 
 
-def convert_split(items: list[Path], out_dir: Path, split: str, config: ConvertConfig, *, workers: int = 1,
+def convert_split(items: list[str | Path], out_dir: Path, split: str, config: ConvertConfig, *, workers: int = 1,
                   part: tuple[int, int] = (0, 1), progress: bool = True) -> ConversionResult:
     """Convert one split's scenario folders into `out_dir`, skipping shards a previous run finished."""
     out_dir.mkdir(parents=True, exist_ok=True)

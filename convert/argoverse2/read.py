@@ -185,10 +185,10 @@ def build_map(data: dict, path: Path, origin: np.ndarray, config: ConvertConfig)
     return builder.build(origin, config.map_spacing_m, config.map_tolerance_m)
 
 
-def read_scenario(scenario_dir: Path, split: str, config: ConvertConfig) -> tuple[Scenario, TrackStats]:
+def read_scenario(scenario_dir: Path | str, split: str, config: ConvertConfig) -> tuple[Scenario, TrackStats]:
     """Convert one scenario folder; raises SkipScenario with a reason for anything unusable."""
     with gc_paused():
-        return _read_scenario(scenario_dir, split, config)
+        return _read_scenario(Path(scenario_dir), split, config)
 
 
 def _read_scenario(scenario_dir: Path, split: str, config: ConvertConfig) -> tuple[Scenario, TrackStats]:
