@@ -8,7 +8,7 @@ import typer
 
 from ..schema import DEFAULT_CODEC
 from ..schema.codec import CODECS
-from .config import ConvertConfig
+from .config import DEFAULT_HORIZON, ConvertConfig
 from .datasets import get_format
 from .errors import OutputConflict
 from .summary import format_summary
@@ -81,7 +81,7 @@ def argoverse2(
     out: Path = typer.Option(Path("shards"), "--out", "-o", help=_OUT_HELP),
     split: str = typer.Option(None, help=_SPLIT_HELP),
     map_spacing: float = typer.Option(1.0, help=_SPACING_HELP),
-    horizon: int = typer.Option(110, help=_HORIZON_HELP),
+    horizon: int = typer.Option(DEFAULT_HORIZON, help=_HORIZON_HELP),
     tracks: str = typer.Option("complete", help=_TRACKS_HELP),
     shard_size: int = typer.Option(256, help="Scenarios per shard."),
     workers: int = typer.Option(1, help="Processes; each converts whole shards."),
@@ -106,7 +106,7 @@ def argoverse1(
     split: str = typer.Option(None, help=_SPLIT_HELP),
     map_radius: float = typer.Option(100.0, help="Keep lanes within this many metres of any agent position."),
     map_spacing: float = typer.Option(1.0, help=_SPACING_HELP),
-    horizon: int = typer.Option(110, help=_HORIZON_HELP),
+    horizon: int = typer.Option(DEFAULT_HORIZON, help=_HORIZON_HELP),
     tracks: str = typer.Option("complete", help=_TRACKS_HELP),
     shard_size: int = typer.Option(256, help="Scenarios per shard."),
     workers: int = typer.Option(1, help="Processes; each converts whole shards."),
@@ -130,7 +130,7 @@ def waymo(
     out: Path = typer.Option(Path("shards"), "--out", "-o", help=_OUT_HELP),
     split: str = typer.Option(None, help=_SPLIT_HELP),
     map_spacing: float = typer.Option(1.0, help=_SPACING_HELP),
-    horizon: int = typer.Option(110, help=_HORIZON_HELP),
+    horizon: int = typer.Option(DEFAULT_HORIZON, help=_HORIZON_HELP),
     tracks: str = typer.Option("complete", help=_TRACKS_HELP),
     shard_size: int = typer.Option(256, help="Scenarios per shard."),
     workers: int = typer.Option(1, help="Processes; each converts whole shards."),

@@ -11,6 +11,9 @@ from ..schema import DEFAULT_CODEC, SCHEMA_VERSION
 
 CONVERTER_VERSION = "0.1.0"
 TRACK_POLICIES = ("complete", "all")
+# One padded length for every dataset (the longest native one, AV2's 110 steps), so shard sets of different
+# datasets batch together; a user may choose another.
+DEFAULT_HORIZON = 110
 
 
 @dataclass(frozen=True)
@@ -20,7 +23,7 @@ class ConvertConfig:
     dataset: str
     map_spacing_m: float = 1.0
     map_tolerance_m: float = 0.05
-    horizon: int = 110
+    horizon: int = DEFAULT_HORIZON
     track_filter: str = "complete"
     shard_size: int = 256
     codec: str = DEFAULT_CODEC

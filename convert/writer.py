@@ -11,6 +11,7 @@ from __future__ import annotations
 import hashlib
 import io
 import json
+import multiprocessing
 import os
 import re
 import tarfile
@@ -204,7 +205,9 @@ def _run(tasks: list[ShardTask], workers: int) -> Iterator[dict]:
     if workers <= 1 or len(tasks) <= 1:
         yield from map(convert_shard, tasks)
         return
-    with ProcessPoolExecutor(max_workers=workers) as pool:
+    # forkserver, not fork: polars' (and pyarrow's) thread pools do not survive a fork of a process that has used
+    # them, and a forked child can hang (seen when a notebook reads with polars, then converts with workers).
+    with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("forkserver")) as pool:
         yield from pool.map(convert_shard, tasks, chunksize=1)
 
 

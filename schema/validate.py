@@ -125,9 +125,10 @@ def _check_agents(s: Scenario, problems: list[str]) -> None:
         problems.append(f"{int(s.is_ego.sum())} agents marked is_ego")
     if s.track_filter == "complete":
         complete = valid[:, : s.num_native_steps].all(axis=1)
-        kept_anyway = s.is_ego | s.is_focal
+        kept_anyway = s.is_ego | s.is_focal | (s.category == TrackCategory.SCORED)
         if not (complete | kept_anyway).all():
-            problems.append("track_filter is 'complete' but an incomplete non-focal, non-ego track is present")
+            problems.append("track_filter is 'complete' but an incomplete track that is not ego, focal or scored "
+                            "is present")
 
 
 def _check_map(s: Scenario, problems: list[str]) -> None:

@@ -243,7 +243,7 @@ def _read_scenario(scenario_dir: Path, split: str, config: ConvertConfig) -> tup
     is_focal = np.zeros(num_tracks, dtype=bool)
     is_focal[focal] = True
     is_ego = np.array([t == EGO_TRACK_ID for t in track_ids])
-    keep, stats = select_tracks(valid, is_focal | is_ego, config.track_filter)
+
 
     # Per-track attributes from each track's first row.
     first_row = np.full(num_tracks, len(row_track), dtype=np.int64)
@@ -256,6 +256,8 @@ def _read_scenario(scenario_dir: Path, split: str, config: ConvertConfig) -> tup
     category = table.column("object_category").to_numpy()[first_row]
     if category.min() < 0 or category.max() > max(TrackCategory):
         raise SkipScenario("unknown object_category", f"{parquet_path}: {sorted(set(category.tolist()))}")
+    # Focal, AV and scored tracks stay whatever their length: they are what AV2 scores.
+    keep, stats = select_tracks(valid, is_focal | is_ego | (category == TrackCategory.SCORED), config.track_filter)
 
     focal_rows = (row_track == focal) & (step == current_step)
     if not focal_rows.any():

@@ -45,7 +45,8 @@ def test_tracks_equal_av2_loader(real_data_dir, policy):
         assert ours.current_step == 49 and native == (50 if split == "test" else 110)
         ref_tracks = {t.track_id: t for t in ref.tracks}
         complete = {tid for tid, t in ref_tracks.items() if len(t.object_states) == native}
-        expected_ids = set(ref_tracks) if policy == "all" else complete | {ref.focal_track_id, "AV"}
+        scored = {tid for tid, t in ref_tracks.items() if t.category.value >= 2}
+        expected_ids = set(ref_tracks) if policy == "all" else complete | scored | {ref.focal_track_id, "AV"}
         assert set(ours.track_id) == expected_ids & set(ref_tracks)
         assert stats.total == len(ref_tracks) and stats.complete == len(complete)
         world = ours.world_position()

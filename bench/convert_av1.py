@@ -1,0 +1,189 @@
+"""Argoverse 1 conversion speed and size against the bare polars CSV read of the same files, in one run.
+
+Baseline (1.0x): `polars.read_csv` of each sequence CSV (nothing else). Compared with it, warm cache, city maps
+parsed once before timing (a worker parses each city once; its cost is printed apart):
+
+  (a) generated sequences: N `write_sample` CSVs with their generated city maps;
+  (b) the real CSVs (shared/data/real/argoverse1) with a generated lattice map covering both cities;
+  for each: read_scenario + encode per sequence vs the bare read; convert_split with 1 and 2 workers (generated
+  set); shard bytes vs raw CSV bytes (`--tracks complete` and `all`).
+
+convert_split's process pool forks by default, and polars' thread pool does not survive a fork of a process that
+already used it (the child hangs), so this script switches multiprocessing to forkserver before anything runs.
+
+    .venv/bin/python bench/convert_av1.py --n 200 --json /tmp/convert_av1.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import multiprocessing
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from _common import REPO, loadavg, machine, median, table, write_json  # noqa: E402
+
+REAL_CSVS = REPO / ".." / "shared" / "data" / "real" / "argoverse1" / "train" / "data"
+TARGETS = {"conversion_vs_csv_read": 5.0, "workers2_vs_workers1": 1.8}
+SPLIT = "train"
+
+
+def bare_read(items: list[str]) -> None:
+    import polars as pl
+
+    for item in items:
+        pl.read_csv(item)
+
+
+def conversion(items: list[str], config) -> tuple[float, float]:  # noqa: ANN001
+    """read_scenario and encode seconds over the items."""
+    from smartpretrain.convert.argoverse1.read import read_scenario
+    from smartpretrain.schema import encode
+
+    t_read = t_encode = 0.0
+    for item in items:
+        t0 = time.perf_counter()
+        scenario, _ = read_scenario(item, SPLIT, config)
+        t1 = time.perf_counter()
+        encode(scenario, config.codec)
+        t_encode += time.perf_counter() - t1
+        t_read += t1 - t0
+    return t_read, t_encode
+
+
+def full_convert(items: list[str], out_dir: Path, config, workers: int) -> tuple[float, dict]:  # noqa: ANN001
+    from smartpretrain.convert.argoverse1.city_map import _CACHE
+    from smartpretrain.convert.writer import convert_split
+
+    _CACHE.clear()  # every run parses the maps, as every fresh worker does (workers=1 runs in this process)
+    if out_dir.exists():
+        shutil.rmtree(out_dir)
+    t0 = time.perf_counter()
+    result = convert_split(items, out_dir, SPLIT, config, workers=workers, progress=False)
+    return time.perf_counter() - t0, result.manifest
+
+
+def make_config(map_dir: Path, tracks: str, shard_size: int):  # noqa: ANN201
+    from smartpretrain.convert.argoverse1.city_map import map_fingerprint
+    from smartpretrain.convert.config import ConvertConfig
+
+    return ConvertConfig("argoverse1", shard_size=shard_size, track_filter=tracks, map_radius_m=100.0,
+                         map_dir=str(map_dir), map_fingerprint=map_fingerprint(map_dir))
+
+
+def measure(name: str, items: list[str], map_dir: Path, repeats: int) -> dict:
+    from smartpretrain.convert.argoverse1.city_map import load_city_map
+    from smartpretrain.convert.argoverse1.write import CITY_MAP_FILES
+
+    config = make_config(map_dir, "complete", 16)
+    t0 = time.perf_counter()
+    for city in CITY_MAP_FILES:
+        load_city_map(map_dir, city)
+    parse_s = time.perf_counter() - t0
+    for item in items:
+        Path(item).read_bytes()
+    bare_read(items[:3])
+    conversion(items[:3], config)
+    runs: dict[str, list[float]] = {"csv_read": [], "read_scenario": [], "encode": [], "conversion": []}
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        bare_read(items)
+        runs["csv_read"].append(time.perf_counter() - t0)
+        t_read, t_encode = conversion(items, config)
+        runs["read_scenario"].append(t_read)
+        runs["encode"].append(t_encode)
+        runs["conversion"].append(t_read + t_encode)
+    ms = {k: 1e3 * median(v) / len(items) for k, v in runs.items()}
+    return {"name": name, "n": len(items), "map_parse_s": parse_s, "ms_per_sequence": ms,
+            "conversion_vs_csv_read": ms["conversion"] / ms["csv_read"], "runs": runs}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--n", type=int, default=200, help="generated sequences (default 200)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--shard-size", type=int, default=16)
+    parser.add_argument("--json", type=Path, default=None)
+    args = parser.parse_args(argv)
+    multiprocessing.set_start_method("forkserver", force=True)
+
+    from smartpretrain.convert.argoverse1.write import write_lattice_maps, write_sample
+
+    info = machine()
+    print(f"convert_av1: N={args.n} generated sequences (seed {args.seed}) + real CSVs from {REAL_CSVS}; "
+          f"repeats={args.repeats} (median)")
+    print(f"machine: {info['cpus_usable']} usable CPUs, python {info['python']}, load avg {info['loadavg_at_start']}")
+    figures: dict = {"benchmark": "convert_av1", "machine": info, "settings": vars(args) | {"json": str(args.json)}}
+    with tempfile.TemporaryDirectory(prefix="bench-convert-av1-") as tmp_name:
+        tmp = Path(tmp_name)
+        t0 = time.perf_counter()
+        items = [str(p) for p in write_sample(tmp / "gen", args.n, args.seed, progress=False)]
+        print(f"write_sample: {time.perf_counter() - t0:.1f} s")
+        results = [measure("generated", items, tmp / "gen" / "maps", args.repeats)]
+        real = sorted(str(p) for p in REAL_CSVS.glob("*.csv")) if REAL_CSVS.is_dir() else []
+        if real:
+            lattice = write_lattice_maps(tmp / "lattice")
+            results.append(measure("real CSVs + lattice map", real, lattice, args.repeats))
+
+        throughput, manifests = {}, {}
+        parse_s = results[0]["map_parse_s"]
+        for workers in (1, 2):
+            times = []
+            for _ in range(args.repeats):
+                seconds, manifests[workers] = full_convert(items, tmp / f"out-w{workers}",
+                                                           make_config(tmp / "gen" / "maps", "complete",
+                                                                       args.shard_size), workers)
+                times.append(seconds)
+            throughput[workers] = len(items) / median(times)
+        _, manifest_all = full_convert(items, tmp / "out-all", make_config(tmp / "gen" / "maps", "all",
+                                                                           args.shard_size), 2)
+        raw = sum(Path(p).stat().st_size for p in items)
+        maps_bytes = sum(p.stat().st_size for p in (tmp / "gen" / "maps").glob("*.xml"))
+
+    for w, manifest in manifests.items():
+        if manifest["counts"]["written"] != len(items):
+            print(f"WARNING: workers={w}: {manifest['counts']} {manifest['skip_reasons']}")
+    rows = []
+    for r in results:
+        ms = r["ms_per_sequence"]
+        rows.append([r["name"], r["n"], f"{ms['csv_read']:.2f}", f"{ms['read_scenario']:.2f}", f"{ms['encode']:.2f}",
+                     f"{ms['conversion']:.2f}", f"{r['conversion_vs_csv_read']:.2f}x", f"{r['map_parse_s']:.2f}"])
+    print()
+    print(table(["set", "N", "csv read ms", "read_scenario ms", "encode ms", "conversion ms", "vs csv read",
+                 "map parse s (once)"], rows, "Per sequence (median of repeats)"))
+    print()
+    print(table(["convert_split", "sequences/s (wall)", "vs 1 worker"],
+                [[f"workers={w}", f"{throughput[w]:.1f}", f"{throughput[w] / throughput[1]:.2f}x"] for w in (1, 2)],
+                f"Throughput, generated set (every run parses the city maps: {parse_s:.2f} s per process)"))
+    shard = {k: sum(s["bytes"] for s in m["shards"]) for k, m in (("complete", manifests[1]), ("all", manifest_all))}
+    print()
+    print(table(["bytes", "MiB", "vs raw CSV"], [
+        ["raw CSVs", f"{raw / 2**20:.2f}", "1.000x"],
+        ["shards --tracks complete", f"{shard['complete'] / 2**20:.2f}", f"{shard['complete'] / raw:.3f}x"],
+        ["shards --tracks all", f"{shard['all'] / 2**20:.2f}", f"{shard['all'] / raw:.3f}x"],
+        ["(city maps XML, shared by all)", f"{maps_bytes / 2**20:.2f}", ""],
+    ], "Size, generated set"))
+    ratios = {f"conversion_vs_csv_read[{r['name']}]": r["conversion_vs_csv_read"] for r in results}
+    ratios["workers2_vs_workers1"] = throughput[2] / throughput[1]
+    checks = [(k, v, "<=", TARGETS["conversion_vs_csv_read"]) for k, v in ratios.items() if k.startswith("conv")]
+    checks.append(("workers2_vs_workers1", ratios["workers2_vs_workers1"], ">=", TARGETS["workers2_vs_workers1"]))
+    print()
+    print(table(["ratio", "measured", "target", ""],
+                [[k, f"{v:.2f}x", f"{op} {t}x", "met" if (v <= t if op == "<=" else v >= t) else "NOT MET"]
+                 for k, v, op, t in checks], "Targets"))
+    info["loadavg_at_end"] = loadavg()
+    print(f"load avg at start {info['loadavg_at_start']}, at end {info['loadavg_at_end']}")
+    figures.update({"results": results, "throughput_sequences_per_s": throughput, "ratios": ratios,
+                    "bytes": {"raw_csv": raw, "shards": shard, "maps_xml": maps_bytes}, "targets": TARGETS})
+    write_json(args.json, figures)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

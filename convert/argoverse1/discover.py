@@ -1,0 +1,39 @@
+"""Find AV1 sequence CSVs under SRC: a split folder, a split folder with `data/`, or a folder of split folders.
+
+The real layout is `<split>/data/<seq>.csv` (e.g. `train/data/1.csv`): the split is the folder above `data/`.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+
+def _csvs(folder: Path) -> list[str]:
+    """The `<seq>.csv` files of one split folder (directly or in its `data/`), as sorted path strings."""
+    data = folder / "data"
+    where = data if data.is_dir() else folder
+    return sorted(str(p) for p in where.glob("*.csv") if p.is_file())
+
+
+def _split_name(folder: Path) -> str:
+    return folder.parent.name if folder.name == "data" else folder.name
+
+
+def discover(src: Path, split: str | None = None) -> dict[str, list[str]]:
+    """Split name -> sorted CSV paths (strings, so lexicographic order is the stable processing order)."""
+    src = Path(src)
+    if not src.is_dir():
+        raise FileNotFoundError(f"{src} is not a folder")
+    direct = _csvs(src)
+    if direct:
+        return {split or _split_name(src): direct}
+    children = sorted(p for p in src.iterdir() if p.is_dir() and p.name != "maps")
+    splits = {c.name: items for c in children if (items := _csvs(c))}
+    if not splits:
+        raise FileNotFoundError(
+            f"no Argoverse 1 sequences under {src}: expected <seq>.csv files in it, in its data/ folder, or one "
+            f"level down (one folder per split, e.g. train/data/*.csv)")
+    if split is not None:
+        raise ValueError(f"--split {split!r} applies to a single split folder, but {src} holds splits "
+                         f"{', '.join(splits)}")
+    return splits

@@ -1,0 +1,296 @@
+"""Argoverse 1 forecasting sequence (`<seq>.csv`) + its city vector map -> schema v1 Scenario.
+
+Steps. A sequence is 50 lidar sweeps nominally at 10 Hz (20 in `test_obs`); the step of a row is the rank of its
+TIMESTAMP among the file's distinct timestamps, as every AV1 consumer indexes them. Rounding (t - t0) / 0.1 does
+not work on the real files: their sweep intervals jitter (0.07-0.15 s) and a few logs drop frames (medians up to
+0.28 s, one interval of 0.51 s in the real sample), so rounding merges two sweeps into one step in 2 of the 60 real
+files and residuals reach 50 ms in a third of them. A file is skipped as "timestamps not 10 Hz" when the median
+interval between its distinct timestamps lies outside [0.6, 5] x 0.1 s (e.g. a 20 Hz or a 1 Hz file, or
+timestamps in other units); the measured median and largest intervals are kept in `source_attributes`.
+
+Derived fields (`field_sources`: heading and velocity DERIVED; position z and size ABSENT):
+- velocity [m/s] by finite differences over the real timestamps of valid consecutive steps: central
+  (p[k+1] - p[k-1]) / (t[k+1] - t[k-1]) where both neighbours are valid, one-sided where only one is, 0 for a
+  step with no valid neighbour (a single-step track, or an isolated step between gaps);
+- heading = atan2(vy, vx) where the speed is >= 0.5 m/s; below that (parked cars, whose positions only jitter)
+  it is held from the nearest step of the same track that moves (the earlier one on ties); a track that never
+  moves that fast gets heading 0.
+
+Roles: OBJECT_TYPE AV -> is_ego, AGENT -> is_focal (category FOCAL), OTHERS -> category UNSCORED; type UNKNOWN.
+Origin: the AGENT's position at the current step. Map: the city map's lanes whose bounding box lies within
+`config.map_radius_m` of any valid position of any track in the CSV (so the map does not depend on `--tracks`).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import polars as pl
+
+from ...schema import SCHEMA_VERSION, AgentType, EdgeType, FieldSource, PolylineType, Scenario, TrackCategory
+from ..config import ConvertConfig
+from ..errors import SkipScenario
+from ..gc_pause import gc_paused
+from ..map_builder import MapBuilder
+from ..tracks import TrackStats, select_tracks
+from .city_map import CityMap, MapFormatError, load_city_map
+
+DATASET = "argoverse1"
+SOURCE_VERSION = "argoverse-forecasting-v1.1"
+NATIVE_DT_S = 0.1
+OBSERVED_STEPS = 20
+"""AV1 observes 20 sweeps (2 s) and predicts 30: the current step is 19 in train/val (50 steps) and test_obs (20)."""
+DT_RANGE = (0.6 * NATIVE_DT_S, 5.0 * NATIVE_DT_S)  # accepted median sweep interval, seconds (see module doc)
+HEADING_MIN_SPEED = 0.5  # m/s; below it a finite-difference heading is noise
+DEFAULT_MAP_RADIUS_M = 100.0
+COLUMNS = ("TIMESTAMP", "TRACK_ID", "OBJECT_TYPE", "X", "Y", "CITY_NAME")
+NUMERIC = ("TIMESTAMP", "X", "Y")
+_SCHEMA = {"TIMESTAMP": pl.Float64, "TRACK_ID": pl.String, "OBJECT_TYPE": pl.String, "X": pl.Float64,
+           "Y": pl.Float64, "CITY_NAME": pl.String}
+_ROLES = ("AV", "AGENT", "OTHERS")
+
+
+def _first_non_numeric(path: Path) -> str:
+    """Re-read as text and name the first value of a numeric column that is not a number."""
+    frame = pl.read_csv(path, infer_schema=False)
+    for name in NUMERIC:
+        if name not in frame.columns:
+            continue
+        text = frame[name]
+        bad = text.cast(pl.Float64, strict=False).is_null() & text.is_not_null()
+        if bad.any():
+            row = int(bad.arg_max())
+            return f"{path}: {name}={text[row]!r} on data row {row + 1}"
+    return f"{path}: a numeric column has an unparseable value"
+
+
+def _read_csv(path: Path) -> pl.DataFrame:
+    if not path.is_file():
+        raise SkipScenario("missing csv", str(path))
+    try:
+        frame = pl.read_csv(path, schema_overrides=_SCHEMA)
+    except pl.exceptions.NoDataError as exc:
+        raise SkipScenario("empty scenario", f"{path}: {exc}") from exc
+    except pl.exceptions.PolarsError as exc:
+        try:  # a well-formed table whose numbers do not parse, or a broken file?
+            detail = _first_non_numeric(path)
+        except pl.exceptions.PolarsError:
+            raise SkipScenario("corrupt csv", f"{path}: {type(exc).__name__}: {str(exc).splitlines()[0]}") from exc
+        raise SkipScenario("non-numeric values", detail) from exc
+    missing = [c for c in COLUMNS if c not in frame.columns]
+    if missing:
+        raise SkipScenario("csv missing columns", f"{path}: {', '.join(missing)}")
+    wrong = [c for c in NUMERIC if frame.schema[c] != pl.Float64]
+    if wrong:  # schema_overrides are not applied to a header-only file, say
+        raise SkipScenario("non-numeric values", f"{path}: columns {', '.join(wrong)} are not numbers")
+    if frame.height == 0:
+        raise SkipScenario("empty scenario", f"{path} has no rows")
+    return frame
+
+
+def derive_motion(xy: np.ndarray, valid: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Velocity [A,N,2] and heading [A,N] from positions [A,N,2] on the steps' timestamps t [N] (see module doc).
+
+    Padded steps come out zero.
+    """
+    num_agents, n = valid.shape
+    velocity = np.zeros((num_agents, n, 2))
+    if n >= 2:
+        has_prev = np.zeros_like(valid)
+        has_prev[:, 1:] = valid[:, 1:] & valid[:, :-1]
+        has_next = np.zeros_like(valid)
+        has_next[:, :-1] = valid[:, :-1] & valid[:, 1:]
+        back = np.zeros_like(xy)
+        back[:, 1:] = (xy[:, 1:] - xy[:, :-1]) / np.diff(t)[None, :, None]
+        fwd = np.zeros_like(xy)
+        fwd[:, :-1] = back[:, 1:]
+        central = np.zeros_like(xy)
+        central[:, 1:-1] = (xy[:, 2:] - xy[:, :-2]) / (t[2:] - t[:-2])[None, :, None]
+        both = has_prev & has_next
+        velocity = np.where(both[..., None], central,
+                            np.where(has_next[..., None], fwd, np.where(has_prev[..., None], back, 0.0)))
+    speed = np.hypot(velocity[..., 0], velocity[..., 1])
+    moving = valid & (speed >= HEADING_MIN_SPEED)
+    raw = np.arctan2(velocity[..., 1], velocity[..., 0])
+    steps = np.broadcast_to(np.arange(n), (num_agents, n))
+    last = np.maximum.accumulate(np.where(moving, steps, -1), axis=1)  # latest moving step <= k, or -1
+    nxt = np.minimum.accumulate(np.where(moving, steps, n)[:, ::-1], axis=1)[:, ::-1]  # earliest >= k, or n
+    to_last = np.where(last >= 0, steps - last, n + 1)
+    to_next = np.where(nxt < n, nxt - steps, n + 1)
+    source = np.clip(np.where(to_next < to_last, nxt, last), 0, n - 1)  # ties: the earlier step
+    held = valid & (np.minimum(to_last, to_next) <= n)
+    heading = np.where(held, np.take_along_axis(raw, source, axis=1), 0.0)
+    velocity[~valid] = 0.0
+    return velocity, heading
+
+
+def crop_map(city: CityMap, positions_xy: np.ndarray, radius: float, origin: np.ndarray,
+             config: ConvertConfig) -> tuple[dict[str, np.ndarray], int]:
+    """The city's lanes near the positions as schema map arrays (+ the number of lanes kept).
+
+    Links between kept lanes become edges; links to lanes the crop dropped, or that the city map lacks, become
+    external edges that keep the target lane id.
+    """
+    kept = city.lanes_near(positions_xy, radius)
+    builder = MapBuilder()
+    if len(kept):
+        starts, ends = city.offsets[kept], city.offsets[kept + 1]
+        counts = ends - starts
+        idx = np.repeat(starts - np.cumsum(counts) + counts, counts) + np.arange(int(counts.sum()))
+        builder.extend(city.points[idx], counts, PolylineType.LANE_CENTERLINE, city.lane_ids[kept],
+                       is_intersection=city.is_intersection[kept], turn_direction=city.turn_direction[kept],
+                       has_traffic_control=city.has_traffic_control[kept])
+        new_index = np.full(city.num_lanes, -1, dtype=np.int64)
+        new_index[kept] = np.arange(len(kept))
+        lo, hi = city.link_offsets[kept], city.link_offsets[kept + 1]
+        n = hi - lo
+        links = np.repeat(lo - np.cumsum(n) + n, n) + np.arange(int(n.sum()))
+        src = np.repeat(np.arange(len(kept)), n)
+        target = city.link_target[links]
+        dst = np.where(target >= 0, new_index[np.maximum(target, 0)], -1)
+        relation = city.link_type[links]
+        internal = dst >= 0
+        for rel in EdgeType:
+            sel = internal & (relation == rel)
+            if sel.any():
+                builder.link(src[sel], rel, dst[sel])
+        for s, rel, target_id in zip(src[~internal].tolist(), relation[~internal].tolist(),
+                                     city.link_target_id[links][~internal].tolist()):
+            builder.link_external(s, EdgeType(rel), target_id)
+    return builder.build(origin, config.map_spacing_m, config.map_tolerance_m), len(kept)
+
+
+def read_scenario(item: str | Path, split: str, config: ConvertConfig) -> tuple[Scenario, TrackStats]:
+    """Convert one sequence CSV; raises SkipScenario with a reason for anything unusable."""
+    with gc_paused():
+        return _read_scenario(Path(item), split, config)
+
+
+def _read_scenario(path: Path, split: str, config: ConvertConfig) -> tuple[Scenario, TrackStats]:
+    frame = _read_csv(path)
+    ts = frame["TIMESTAMP"].to_numpy()
+    x = frame["X"].to_numpy()
+    y = frame["Y"].to_numpy()
+    finite = np.isfinite(ts) & np.isfinite(x) & np.isfinite(y)
+    if not finite.all():
+        row = int(np.flatnonzero(~finite)[0])
+        raise SkipScenario("non-finite values", f"{path}: data row {row + 1} (and {int((~finite).sum()) - 1} more)")
+    if frame["TRACK_ID"].null_count() or frame["OBJECT_TYPE"].null_count() or frame["CITY_NAME"].null_count():
+        raise SkipScenario("csv missing values", f"{path}: empty TRACK_ID, OBJECT_TYPE or CITY_NAME")
+
+    times, step = np.unique(ts, return_inverse=True)
+    num_native = len(times)
+    if num_native < OBSERVED_STEPS:
+        raise SkipScenario("too few timestamps", f"{path}: {num_native} distinct timestamps, need "
+                           f">= {OBSERVED_STEPS} observed steps")
+    intervals = np.diff(times)
+    median_dt = float(np.median(intervals))
+    if not DT_RANGE[0] <= median_dt <= DT_RANGE[1]:
+        raise SkipScenario("timestamps not 10 Hz", f"{path}: median interval {median_dt:.4f} s between "
+                           f"{num_native} distinct timestamps, expected ~{NATIVE_DT_S} s")
+    if num_native > config.horizon:
+        raise SkipScenario("longer than horizon", f"{path}: {num_native} steps > --horizon {config.horizon}")
+    current_step = OBSERVED_STEPS - 1
+
+    codes = frame["TRACK_ID"].rank("dense").to_numpy().astype(np.int64) - 1  # tracks in id order
+    track_ids = frame["TRACK_ID"].unique().sort().to_list()
+    num_tracks = len(track_ids)
+    flat = codes * num_native + step
+    valid = np.zeros(num_tracks * num_native, dtype=bool)
+    valid[flat] = True
+    if int(valid.sum()) != len(flat):
+        raise SkipScenario("duplicate states", f"{path}: a track has two rows with one TIMESTAMP")
+    valid = valid.reshape(num_tracks, num_native)
+
+    first_row = np.full(num_tracks, len(codes), dtype=np.int64)
+    np.minimum.at(first_row, codes, np.arange(len(codes)))
+    roles = frame["OBJECT_TYPE"].gather(first_row).to_list()
+    unknown = sorted(set(roles) - set(_ROLES))
+    if unknown:
+        raise SkipScenario("unknown object_type", f"{path}: {', '.join(map(str, unknown))}")
+    is_ego = np.array([r == "AV" for r in roles])
+    is_focal = np.array([r == "AGENT" for r in roles])
+    if not is_focal.any():
+        raise SkipScenario("no AGENT track", str(path))
+    if is_focal.sum() > 1 or is_ego.sum() > 1:
+        raise SkipScenario("several AGENT or AV tracks", f"{path}: {int(is_focal.sum())} AGENT, "
+                           f"{int(is_ego.sum())} AV tracks")
+    focal = int(np.flatnonzero(is_focal)[0])
+    if not valid[focal, current_step]:
+        raise SkipScenario("AGENT not observed at the current step", f"{path}: step {current_step}")
+    cities = frame["CITY_NAME"].unique().to_list()
+    if len(cities) != 1:
+        raise SkipScenario("several cities", f"{path}: {', '.join(sorted(map(str, cities)))}")
+    city_name = str(cities[0])
+
+    # Dense [A, N] positions in the city frame, then the kept tracks relative to the origin.
+    xy = np.zeros((num_tracks, num_native, 2))
+    xy[codes, step, 0] = x
+    xy[codes, step, 1] = y
+    origin = np.array([xy[focal, current_step, 0], xy[focal, current_step, 1], 0.0])
+
+    if config.map_dir is None:
+        raise SkipScenario("no map for city", f"{path}: city {city_name}, and no --map-dir given")
+    try:
+        city = load_city_map(Path(config.map_dir), city_name)
+    except MapFormatError as exc:
+        raise SkipScenario("malformed city map", str(exc)) from exc
+    if city is None:
+        raise SkipScenario("no map for city", f"{path}: no pruned_argoverse_{city_name}_*_vector_map.xml in "
+                           f"{config.map_dir}")
+
+    keep, stats = select_tracks(valid, is_ego | is_focal, config.track_filter)
+    kxy, kvalid = xy[keep], valid[keep]
+    velocity, heading = derive_motion(kxy, kvalid, times)
+    num_kept, horizon = int(keep.sum()), config.horizon
+    position = np.zeros((num_kept, horizon, 3), dtype=np.float32)
+    position[:, :num_native, :2] = np.where(kvalid[..., None], kxy - origin[:2], 0.0)
+    velocity_out = np.zeros((num_kept, horizon, 2), dtype=np.float32)
+    velocity_out[:, :num_native] = velocity
+    heading_out = np.zeros((num_kept, horizon), dtype=np.float32)
+    heading_out[:, :num_native] = heading
+    valid_out = np.zeros((num_kept, horizon), dtype=bool)
+    valid_out[:, :num_native] = kvalid
+
+    radius = DEFAULT_MAP_RADIUS_M if config.map_radius_m is None else config.map_radius_m
+    map_arrays, num_lanes = crop_map(city, np.stack([x, y], axis=1), radius, origin, config)
+    category = np.where(is_focal, TrackCategory.FOCAL, TrackCategory.UNSCORED).astype(np.uint8)
+
+    scenario = Scenario(
+        schema_version=SCHEMA_VERSION,
+        dataset=DATASET,
+        source_version=SOURCE_VERSION,
+        split=split,
+        scenario_id=path.stem,
+        city=city_name,
+        map_id=city.path.stem,
+        dt=NATIVE_DT_S,
+        num_native_steps=num_native,
+        current_step=current_step,
+        horizon=horizon,
+        start_timestamp_ns=int(round(float(times[0]) * 1e9)),
+        origin=origin,
+        map_spacing_m=config.map_spacing_m,
+        track_filter=config.track_filter,
+        field_sources={"position_z": FieldSource.ABSENT, "heading": FieldSource.DERIVED,
+                       "velocity": FieldSource.DERIVED, "size": FieldSource.ABSENT},
+        converter=config.converter_meta(),
+        source_attributes={"timestamp_interval_median_s": f"{median_dt:.4f}",
+                           "timestamp_interval_max_s": f"{float(intervals.max()):.4f}",
+                           "map_radius_m": f"{radius:g}", "map_lanes": str(num_lanes)},
+        track_id=[track_ids[i] for i in np.flatnonzero(keep)],
+        agent_type=np.full(num_kept, AgentType.UNKNOWN, dtype=np.uint8),
+        category=category[keep],
+        is_ego=is_ego[keep],
+        is_focal=is_focal[keep],
+        is_interest=np.zeros(num_kept, dtype=bool),
+        difficulty=np.zeros(num_kept, dtype=np.uint8),
+        position=position,
+        heading=heading_out,
+        velocity=velocity_out,
+        size=np.zeros((num_kept, horizon, 3), dtype=np.float32),
+        valid=valid_out,
+        **map_arrays,
+    )
+    return scenario, stats

@@ -1,0 +1,666 @@
+"""Waymo Open Motion `Scenario` proto (one TFRecord record) -> schema v1 Scenario.
+
+Parsing: `scenario_pb2.Scenario.FromString` (upb) parses the record and gives every scalar and list; fields the
+public proto does not know are skipped by protobuf itself. The two hot loops, ~20k map points and ~7.5k object
+states per scenario, are not read through the message objects (measured ~7x the parse itself) but decoded from
+the record bytes with numpy: a short walk over the record's wire format finds where each track's states and each
+map feature's points begin, and since protobuf writes a repeated message as consecutive, identically-shaped
+records (a MapPoint is 29 bytes, an ObjectState with all ten fields 61), all of them are gathered and decoded at
+once. Every such record's tag bytes are checked first; a track or feature whose records do not have that exact
+shape (a missing or extra field, an unknown field, another field order) is read through the proto instead, so
+the fast path never changes a value, only the time.
+
+Tracks: every track, with `--tracks complete` only those valid on every native step plus the sdc (tracks to
+predict that are incomplete are dropped like AV2's scored tracks: the schema validator exempts only ego and focal
+tracks). position = center minus origin (origin = sdc center x, y, z at `current_time_index`), heading wrapped to
+[-pi, pi), velocity, size (length, width, height) per valid step; all SOURCE. tracks_to_predict -> category SCORED
+and `difficulty` = the proto's DifficultyLevel as given (0 NONE, 1 LEVEL_1, 2 LEVEL_2; also 0 for every track that
+is not to be predicted, so `category` is what says "scored"); other tracks UNSCORED; objects_of_interest (track
+ids) -> is_interest; sdc_track_index -> is_ego. WOMD has no focal track.
+
+Map, in the order of `map_features` (a feature split at a gap gives consecutive polylines): lane -> LANE_CENTERLINE
+(lane_type FREEWAY / SURFACE_STREET / BIKE, NONE for undefined; speed_limit_mph -> m/s, NaN where absent or 0;
+`interpolating` is not kept), road_line -> ROAD_LINE + mark_type, road_edge -> ROAD_EDGE + road_edge_type,
+crosswalk / speed_bump / driveway -> closed outlines (first point repeated unless already closed), stop_sign ->
+one point. Edges ("dst is the <relation> of src"): entry_lanes PREDECESSOR, exit_lanes SUCCESSOR, left/right
+neighbours LEFT/RIGHT_NEIGHBOR, left/right boundaries LEFT/RIGHT_BOUNDARY (lane -> the road line or road edge the
+boundary segment names; each target once per lane), stop sign CONTROLS lane. Targets not in the map become
+external edges by feature id. Dropped in v1: the index ranges of neighbour and boundary segments (which part of a
+lane borders what), boundary_type of a segment (the road line carries its own type), `interpolating`.
+
+Single-point polylines (WOMD has them: about 30% of scenarios) stay one point. Gaps: a lane, road line or road
+edge whose consecutive points are more than `GAP_SPLIT_M` (5 m, ten times WOMD's ~0.5 m spacing) apart is split
+there into separate polylines with the same source id, because resampling across the gap would invent a straight
+road element that is not in the source (the real sample has road edges with 12-53 m jumps). Relations of a split
+feature: SUCCESSOR leaves from its last piece and PREDECESSOR from its first, a link *to* a split lane arrives at
+its first (SUCCESSOR) / last (PREDECESSOR) piece, every other relation connects every piece of the source to every
+piece of the target, and the pieces are chained by SUCCESSOR / PREDECESSOR. Polygons are never split (their sides
+can be long).
+
+Dynamic map states: one signal per lane id that has a state at any step, in order of first appearance;
+signal_lane = the lane's (first) polyline; signal_stop_point = the first stop point seen; signal_state[t, s] the
+lane's state at step t, UNKNOWN where absent and on padded steps. A state for a lane not in the map is dropped and
+counted in source_attributes["signals_without_lane"].
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+from google.protobuf.message import DecodeError
+from waymo_open_dataset.protos import scenario_pb2
+
+from ...schema import (
+    SCHEMA_VERSION,
+    AgentType,
+    EdgeType,
+    FieldSource,
+    LaneType,
+    MarkType,
+    PolylineType,
+    RoadEdgeType,
+    Scenario,
+    SignalState,
+    TrackCategory,
+)
+from ..config import ConvertConfig
+from ..errors import SkipScenario
+from ..gc_pause import gc_paused
+from ..map_builder import MapBuilder
+from ..tracks import TrackStats, select_tracks
+from .discover import parse_item
+from .tfrecord import RecordError, looks_like_tf_example, read_record
+
+__all__ = ["GAP_SPLIT_M", "read_scenario", "scenario_from_proto"]
+
+DATASET = "waymo"
+SOURCE_VERSION = "womd-scenario"
+NATIVE_DT_S = 0.1
+DT_TOLERANCE_S = 5e-3  # real timestamps step by 0.09999..0.10002 s
+GAP_SPLIT_M = 5.0
+MPH_TO_MPS = 0.44704
+
+_AGENT_TYPES = np.array([AgentType.UNKNOWN, AgentType.VEHICLE, AgentType.PEDESTRIAN, AgentType.CYCLIST,
+                         AgentType.OTHER], dtype=np.uint8)
+_LANE_TYPES = np.array([LaneType.NONE, LaneType.FREEWAY, LaneType.SURFACE_STREET, LaneType.BIKE], dtype=np.uint8)
+_MARK_TYPES = np.array([MarkType.UNKNOWN, MarkType.DASHED_WHITE, MarkType.SOLID_WHITE, MarkType.DOUBLE_SOLID_WHITE,
+                        MarkType.DASHED_YELLOW, MarkType.DOUBLE_DASH_YELLOW, MarkType.SOLID_YELLOW,
+                        MarkType.DOUBLE_SOLID_YELLOW, MarkType.PASSING_DOUBLE_YELLOW], dtype=np.uint8)
+_MAX_SIGNAL = int(max(SignalState))
+_SUCC, _PRED = int(EdgeType.SUCCESSOR), int(EdgeType.PREDECESSOR)
+_PREDECESSOR = int(EdgeType.PREDECESSOR)
+_SUCCESSOR = int(EdgeType.SUCCESSOR)
+_LEFT_NEIGHBOR = int(EdgeType.LEFT_NEIGHBOR)
+_RIGHT_NEIGHBOR = int(EdgeType.RIGHT_NEIGHBOR)
+_LEFT_BOUNDARY = int(EdgeType.LEFT_BOUNDARY)
+_RIGHT_BOUNDARY = int(EdgeType.RIGHT_BOUNDARY)
+_CONTROLS = int(EdgeType.CONTROLS)
+_ROAD_EDGE_TYPES = np.array([RoadEdgeType.UNKNOWN, RoadEdgeType.BOUNDARY, RoadEdgeType.MEDIAN], dtype=np.uint8)
+
+# MapFeature oneof field number -> (name, our type, field number of its points, is a polygon)
+_FEATURES = {
+    3: ("lane", PolylineType.LANE_CENTERLINE, 8, False),
+    4: ("road_line", PolylineType.ROAD_LINE, 2, False),
+    5: ("road_edge", PolylineType.ROAD_EDGE, 2, False),
+    7: ("stop_sign", PolylineType.STOP_SIGN, 2, False),
+    8: ("crosswalk", PolylineType.CROSSWALK, 1, True),
+    9: ("speed_bump", PolylineType.SPEED_BUMP, 1, True),
+    10: ("driveway", PolylineType.DRIVEWAY, 1, True),
+}
+_FEATURE_NUMBER = {name: number for number, (name, *_rest) in _FEATURES.items()}
+_SPLITTABLE = {PolylineType.LANE_CENTERLINE, PolylineType.ROAD_LINE, PolylineType.ROAD_EDGE}
+
+# Wire shapes of the fast path: MapPoint {1: x, 2: y, 3: z} doubles = 27 bytes behind a 2-byte key + length;
+# ObjectState {2..4: doubles, 5..10: floats, 11: bool} = 59 bytes behind key 0x1a (Track field 3) + length.
+_POINT_BYTES = 29
+_POINT_DTYPE = np.dtype({"names": ["key", "len", "tx", "x", "ty", "y", "tz", "z"],
+                         "formats": ["u1", "u1", "u1", "<f8", "u1", "<f8", "u1", "<f8"],
+                         "offsets": [0, 1, 2, 3, 11, 12, 20, 21], "itemsize": _POINT_BYTES})
+_STATE_BYTES = 61
+_STATE_TAGS = ((0, 0x1A), (1, 59), (2, 0x11), (11, 0x19), (20, 0x21), (29, 0x2D), (34, 0x35), (39, 0x3D),
+               (44, 0x45), (49, 0x4D), (54, 0x55), (59, 0x58))
+_STATE_FIELDS = ("center_x", "center_y", "center_z", "length", "width", "height", "heading", "velocity_x",
+                 "velocity_y")
+_STATE_DTYPE = np.dtype({"names": [*_STATE_FIELDS, "valid"],
+                         "formats": ["<f8"] * 3 + ["<f4"] * 6 + ["u1"],
+                         "offsets": [3, 12, 21, 30, 35, 40, 45, 50, 55, 60], "itemsize": _STATE_BYTES})
+_STATE_TAG_COLUMNS = np.array([c for c, _ in _STATE_TAGS])
+_STATE_TAG_VALUES = np.array([v for _, v in _STATE_TAGS], dtype=np.uint8)
+_RAW_STATE = np.dtype((np.void, _STATE_BYTES))
+
+
+def _records(buf_np: np.ndarray, dtype: np.dtype) -> np.ndarray:
+    """A zero-copy array whose element i is the `dtype.itemsize` bytes starting at byte i of the buffer.
+
+    Indexing it with record start positions gathers whole records with one fancy index (a memcpy each), which is
+    several times faster than gathering an [n, width] uint8 block.
+    """
+    return np.ndarray(shape=(len(buf_np) - 64,), dtype=dtype, buffer=buf_np, offset=0, strides=(1,))
+
+
+# ------------------------------------------------------------------------------------------------------------
+# Wire-format walking (positions only; values come from the proto or from the numpy decode)
+# ------------------------------------------------------------------------------------------------------------
+
+
+def _fields(buf: bytes, start: int, end: int):  # noqa: ANN202 - a generator of tuples
+    """(field number, key position, value start, value end) of each field of the message buf[start:end]."""
+    pos = start
+    while pos < end:
+        key_pos = pos
+        key = shift = 0
+        while True:
+            byte = buf[pos]
+            pos += 1
+            key |= (byte & 0x7F) << shift
+            if byte < 0x80:
+                break
+            shift += 7
+        wire = key & 7
+        if wire == 0:
+            while buf[pos] >= 0x80:
+                pos += 1
+            pos += 1
+            yield key >> 3, key_pos, pos, pos
+        elif wire == 2:
+            size = shift = 0
+            while True:
+                byte = buf[pos]
+                pos += 1
+                size |= (byte & 0x7F) << shift
+                if byte < 0x80:
+                    break
+                shift += 7
+            yield key >> 3, key_pos, pos, pos + size
+            pos += size
+        elif wire == 1:
+            pos += 8
+        elif wire == 5:
+            pos += 4
+        else:
+            raise ValueError(f"wire type {wire}")
+
+
+def _first(buf: bytes, start: int, end: int, number: int) -> int:
+    """Key position of the first field `number` in buf[start:end], or -1."""
+    for n, key_pos, _, _ in _fields(buf, start, end):
+        if n == number:
+            return key_pos
+    return -1
+
+
+def _locate(buf: bytes) -> tuple[list[tuple[int, int]], list[tuple[int, int, int]]]:
+    """(first state key, payload end) per track, and (oneof number, first point key, payload end) per feature.
+
+    -1 where not found; the lists follow the proto's order of tracks and map_features.
+    """
+    track_pos: list[int] = []
+    feature_pos: list[tuple[int, int, int]] = []
+    for number, _, start, end in _fields(buf, 0, len(buf)):
+        if number == 2:
+            track_pos.append((_first(buf, start, end, 3), end))
+        elif number == 8:
+            found = (0, -1, -1)
+            for n, _, sub_start, sub_end in _fields(buf, start, end):
+                if n in _FEATURES:
+                    found = (n, _first(buf, sub_start, sub_end, _FEATURES[n][2]), sub_end)
+            feature_pos.append(found)
+    return track_pos, feature_pos
+
+
+# ------------------------------------------------------------------------------------------------------------
+# Tracks
+# ------------------------------------------------------------------------------------------------------------
+
+
+def _state_starts(buf_np: np.ndarray, track_pos: list[tuple[int, int]], num_steps: int) -> np.ndarray:
+    """Key position [A, N] of each state record, -1 for a track whose states are not one run of short records.
+
+    States differ in size (an invalid state is often just center_z + valid, 13 bytes), so each position follows
+    from the previous one's length byte: one numpy step per time step, over all tracks at once.
+    """
+    first = np.array([p[0] for p in track_pos], dtype=np.int64)
+    ends = np.array([p[1] for p in track_pos], dtype=np.int64)
+    starts = np.zeros((len(first), num_steps), dtype=np.int64)
+    ok = first >= 0
+    pos = np.where(ok, first, 0)
+    limit = len(buf_np) - 64
+    for t in range(num_steps):
+        np.minimum(pos, limit, out=pos)
+        starts[:, t] = pos
+        pos += buf_np[pos + 1]
+        pos += 2
+    ok &= ((buf_np[starts] == 0x1A) & (buf_np[starts + 1] < 0x80)).all(axis=1) & (pos <= ends)
+    starts[~ok] = -1
+    return starts
+
+
+def _track_arrays(proto: scenario_pb2.Scenario, buf_np: np.ndarray, track_pos: list[tuple[int, int]],
+                  num_steps: int, where: str) -> dict[str, np.ndarray]:
+    """State fields as [A, N] arrays (float64 / float32 / bool), decoded in bulk where the wire shape allows.
+
+    Fast shapes: the full 61-byte state, and the 13-byte invalid state (center_z, valid=false), whose values are
+    not used. Any other state is read through the proto.
+    """
+    tracks = proto.tracks
+    num_tracks = len(tracks)
+    counts = np.array([len(t.states) for t in tracks], dtype=np.int64)
+    if num_tracks and (counts != num_steps).any():
+        bad = int(np.flatnonzero(counts != num_steps)[0])
+        raise SkipScenario("track length mismatch", f"{where}: track {tracks[bad].id} has {counts[bad]} states, "
+                           f"the scenario {num_steps} timestamps")
+    out = {name: np.zeros((num_tracks, num_steps), dtype=np.float64 if i < 3 else np.float32)
+           for i, name in enumerate(_STATE_FIELDS)}
+    out["valid"] = np.zeros((num_tracks, num_steps), dtype=bool)
+    if num_tracks == 0 or num_steps == 0:
+        return out
+    if len(track_pos) != num_tracks:
+        track_pos = [(-1, -1)] * num_tracks
+    starts = _state_starts(buf_np, track_pos, num_steps)
+    flat = starts.ravel()
+    raw = _records(buf_np, _RAW_STATE)[np.maximum(flat, 0)]
+    rows = raw.view(np.uint8).reshape(len(flat), _STATE_BYTES)
+    full = (rows[:, _STATE_TAG_COLUMNS] == _STATE_TAG_VALUES).all(axis=1) & (rows[:, 60] <= 1) & (flat >= 0)
+    short_invalid = (flat >= 0) & (rows[:, 1] == 11) & (rows[:, 2] == 0x21) & (rows[:, 11] == 0x58) & \
+        (rows[:, 12] == 0)
+    decoded = raw[full].view(_STATE_DTYPE)
+    a, t = np.divmod(np.flatnonzero(full), num_steps)
+    for name in (*_STATE_FIELDS, "valid"):
+        out[name][a, t] = decoded[name]
+    slow = ~(full | short_invalid)
+    for cell in np.flatnonzero(slow).tolist():  # the general path: through the message objects
+        a, t = divmod(cell, num_steps)
+        state = tracks[a].states[t]
+        for name in _STATE_FIELDS:
+            out[name][a, t] = getattr(state, name)
+        out["valid"][a, t] = state.valid
+    return out
+
+
+# ------------------------------------------------------------------------------------------------------------
+# Map
+# ------------------------------------------------------------------------------------------------------------
+
+
+def _feature_points(proto: scenario_pb2.Scenario, buf: bytes, buf_np: np.ndarray,
+                    feature_pos: list[tuple[int, int, int]]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """World points [P,3] of every feature in order, points per feature, and each feature's oneof number."""
+    features = proto.map_features
+    kinds = np.array([_FEATURE_NUMBER.get(f.WhichOneof("feature_data"), 0) for f in features], dtype=np.int64)
+    counts = np.zeros(len(features), dtype=np.int64)
+    for i, (f, kind) in enumerate(zip(features, kinds.tolist())):
+        if kind == 7:
+            counts[i] = 1 if f.stop_sign.HasField("position") else 0
+        elif kind:
+            name, _, _, polygon = _FEATURES[kind]
+            message = getattr(f, name)
+            counts[i] = len(message.polygon if polygon else message.polyline)
+    fast = np.array([p[0] == k and p[1] >= 0 and k != 7 for p, k in zip(feature_pos, kinds.tolist())]
+                    if len(feature_pos) == len(features) else [False] * len(features), dtype=bool)
+    fast &= counts > 0
+    first = np.array([p[1] for p in feature_pos] if len(feature_pos) == len(features) else [-1] * len(features),
+                     dtype=np.int64)
+    ends = np.array([p[2] for p in feature_pos] if len(feature_pos) == len(features) else [-1] * len(features),
+                    dtype=np.int64)
+    fast &= first + _POINT_BYTES * counts <= ends
+    total = int(counts.sum())
+    offsets = np.concatenate([[0], np.cumsum(counts)])
+    points = np.zeros((total, 3), dtype=np.float64)
+    if fast.any():
+        fc = counts[fast]
+        local = np.arange(int(fc.sum())) - np.repeat(np.cumsum(fc) - fc, fc)
+        starts = np.repeat(first[fast], fc) + _POINT_BYTES * local
+        decoded = _records(buf_np, _POINT_DTYPE)[starts]
+        ok = (decoded["len"] == 27) & (decoded["tx"] == 0x09) & (decoded["ty"] == 0x11) & (decoded["tz"] == 0x19)
+        ok &= decoded["key"] == buf_np[np.repeat(first[fast], fc)]
+        feature_ok = np.logical_and.reduceat(ok, np.cumsum(fc) - fc) if len(ok) else ok
+        xyz = np.stack([decoded["x"], decoded["y"], decoded["z"]], axis=1)
+        dest = np.repeat(offsets[:-1][fast], fc) + local
+        keep = np.repeat(feature_ok, fc)
+        points[dest[keep]] = xyz[keep]
+        fast[np.flatnonzero(fast)[~feature_ok]] = False
+    for i in np.flatnonzero(~fast & (counts > 0)).tolist():
+        f = features[i]
+        kind = int(kinds[i])
+        if kind == 7:
+            pts = [f.stop_sign.position]
+        else:
+            name, _, _, polygon = _FEATURES[kind]
+            message = getattr(f, name)
+            pts = message.polygon if polygon else message.polyline
+        points[offsets[i]:offsets[i + 1]] = [(p.x, p.y, p.z) for p in pts]
+    return points, counts, kinds
+
+
+def _pieces(points: np.ndarray, counts: np.ndarray, kinds: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Point index [P'] into `points`, points per polyline, feature of each polyline (gap splits, closed polygons)."""
+    types = np.array([_FEATURES[k][1] if k else 255 for k in kinds.tolist()], dtype=np.int64)
+    polygon = np.isin(kinds, (8, 9, 10))
+    offsets = np.concatenate([[0], np.cumsum(counts)])
+    starts, lasts = offsets[:-1], offsets[1:] - 1
+    close = polygon & (counts >= 2)
+    if close.any():
+        same = np.all(points[np.minimum(starts, len(points) - 1)] == points[np.maximum(lasts, 0)], axis=1)
+        close &= ~same
+    out_counts = counts + close
+    total = int(out_counts.sum())
+    local = np.arange(total) - np.repeat(np.cumsum(out_counts) - out_counts, out_counts)
+    index = np.repeat(starts, out_counts) + local
+    index[local == np.repeat(counts, out_counts)] = np.repeat(starts, out_counts)[local == np.repeat(counts,
+                                                                                                     out_counts)]
+    feature_of = np.repeat(np.arange(len(counts)), out_counts)
+    # Breaks: a gap inside a splittable feature ends a piece.
+    breaks = np.zeros(total, dtype=bool)  # True where a new polyline starts
+    breaks[np.cumsum(out_counts)[:-1][out_counts[1:] > 0] if len(out_counts) > 1 else []] = True
+    if total:
+        breaks[0] = True
+        pts = points[index]
+        gap = np.linalg.norm(np.diff(pts[:, :2], axis=0), axis=1) > GAP_SPLIT_M
+        splittable = np.isin(types, [int(t) for t in _SPLITTABLE])[feature_of]
+        inner = gap & (feature_of[1:] == feature_of[:-1]) & splittable[1:]
+        breaks[1:] |= inner
+    piece_start = np.flatnonzero(breaks)
+    piece_counts = np.diff(np.concatenate([piece_start, [total]]))
+    return index, piece_counts, feature_of[piece_start]
+
+
+def _targets(ids: list[int]) -> list[int]:
+    """Ids in first-seen order, each once."""
+    return list(dict.fromkeys(ids))
+
+
+def build_map(proto: scenario_pb2.Scenario, buf: bytes, buf_np: np.ndarray, feature_pos: list[tuple[int, int, int]],
+              origin: np.ndarray, config: ConvertConfig, where: str) -> dict[str, np.ndarray]:
+    features = proto.map_features
+    points, counts, kinds = _feature_points(proto, buf, buf_np, feature_pos)
+    if not np.isfinite(points).all():
+        raise SkipScenario("non-finite values", f"{where}: map points are not finite")
+    keep = (kinds > 0) & (counts > 0)  # a feature with no points (or of a kind this proto does not name) is dropped
+    if not keep.all():
+        offsets = np.concatenate([[0], np.cumsum(counts)])
+        point_keep = np.repeat(keep, counts)
+        points, counts, kinds = points[point_keep], counts[keep], kinds[keep]
+        del offsets
+    kept = np.flatnonzero(keep)
+    index, piece_counts, piece_feature = _pieces(points, counts, kinds)
+    n_features = len(kept)
+    ids = np.array([features[int(i)].id for i in kept], dtype=np.int64)
+    ptype = np.array([_FEATURES[k][1] for k in kinds.tolist()], dtype=np.uint8)
+    lane_type = np.zeros(n_features, dtype=np.uint8)
+    mark_type = np.zeros(n_features, dtype=np.uint8)
+    edge_type = np.zeros(n_features, dtype=np.uint8)
+    speed = np.full(n_features, np.nan, dtype=np.float32)
+    links: list[tuple[int, int, int]] = []  # (feature position, relation, target feature id)
+    for j, (i, kind) in enumerate(zip(kept.tolist(), kinds.tolist())):
+        f = features[i]
+        if kind == 3:
+            lane = f.lane
+            lane_type[j] = _LANE_TYPES[lane.type] if 0 <= lane.type < len(_LANE_TYPES) else LaneType.NONE
+            if lane.speed_limit_mph > 0:
+                speed[j] = lane.speed_limit_mph * MPH_TO_MPS
+            links += [(j, _PREDECESSOR, t) for t in _targets(list(lane.entry_lanes))]
+            links += [(j, _SUCCESSOR, t) for t in _targets(list(lane.exit_lanes))]
+            links += [(j, _LEFT_NEIGHBOR, t) for t in _targets([n.feature_id for n in lane.left_neighbors])]
+            links += [(j, _RIGHT_NEIGHBOR, t)
+                      for t in _targets([n.feature_id for n in lane.right_neighbors])]
+            links += [(j, _LEFT_BOUNDARY, t)
+                      for t in _targets([b.boundary_feature_id for b in lane.left_boundaries])]
+            links += [(j, _RIGHT_BOUNDARY, t)
+                      for t in _targets([b.boundary_feature_id for b in lane.right_boundaries])]
+        elif kind == 4:
+            t = f.road_line.type
+            mark_type[j] = _MARK_TYPES[t] if 0 <= t < len(_MARK_TYPES) else MarkType.UNKNOWN
+        elif kind == 5:
+            t = f.road_edge.type
+            edge_type[j] = _ROAD_EDGE_TYPES[t] if 0 <= t < len(_ROAD_EDGE_TYPES) else RoadEdgeType.UNKNOWN
+        elif kind == 7:
+            links += [(j, _CONTROLS, t) for t in _targets(list(f.stop_sign.lane))]
+
+    builder = MapBuilder()
+    builder.extend(points[index], piece_counts, ptype[piece_feature], ids[piece_feature],
+                   lane_type=lane_type[piece_feature], mark_type=mark_type[piece_feature],
+                   road_edge_type=edge_type[piece_feature], speed_limit_mps=speed[piece_feature])
+    first_piece = np.full(n_features, -1, dtype=np.int64)
+    last_piece = np.full(n_features, -1, dtype=np.int64)
+    np.maximum.at(last_piece, piece_feature, np.arange(len(piece_feature)))
+    first_piece[piece_feature[::-1]] = np.arange(len(piece_feature))[::-1]
+    split = np.flatnonzero(last_piece > first_piece)
+    position_of: dict[int, int] = {}
+    for j, fid in enumerate(ids.tolist()):
+        position_of.setdefault(fid, j)
+
+    fp, lp = first_piece.tolist(), last_piece.tolist()
+    for j in split.tolist():  # the pieces of a split feature follow each other
+        chain = np.arange(fp[j], lp[j])
+        builder.link(chain, EdgeType.SUCCESSOR, chain + 1)
+        builder.link(chain + 1, EdgeType.PREDECESSOR, chain)
+    edges: dict[int, tuple[list[int], list[int]]] = {int(r): ([], []) for r in EdgeType}
+    for j, relation, target in links:
+        k = position_of.get(target)
+        if k is None:
+            builder.link_external(lp[j] if relation == _SUCC else fp[j], EdgeType(relation), target)
+            continue
+        srcs, dsts = edges[relation]
+        if relation == _SUCC:
+            srcs.append(lp[j])
+            dsts.append(fp[k])
+        elif relation == _PRED:
+            srcs.append(fp[j])
+            dsts.append(lp[k])
+        else:
+            for a in range(fp[j], lp[j] + 1):
+                for b in range(fp[k], lp[k] + 1):
+                    srcs.append(a)
+                    dsts.append(b)
+    for relation, (srcs, dsts) in edges.items():
+        if srcs:
+            builder.link(np.array(srcs, dtype=np.int64), EdgeType(relation), np.array(dsts, dtype=np.int64))
+    arrays = builder.build(origin, config.map_spacing_m, config.map_tolerance_m)
+    arrays["_lane_piece"] = {fid: int(first_piece[j]) for fid, j in position_of.items() if kinds[j] == 3}
+    return arrays
+
+
+# ------------------------------------------------------------------------------------------------------------
+# Signals
+# ------------------------------------------------------------------------------------------------------------
+
+
+def _signals(proto: scenario_pb2.Scenario, lane_piece: dict[int, int], origin: np.ndarray, horizon: int,
+             num_steps: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    columns: dict[int, int] = {}
+    stop_points: list[tuple[float, float, float]] = []
+    cells: list[tuple[int, int, int]] = []
+    dropped: set[int] = set()
+    for t, dms in enumerate(proto.dynamic_map_states):
+        if t >= num_steps:
+            break
+        for ls in dms.lane_states:
+            lane = ls.lane
+            if lane not in lane_piece:
+                dropped.add(lane)
+                continue
+            s = columns.get(lane)
+            if s is None:
+                s = columns[lane] = len(columns)
+                p = ls.stop_point
+                stop_points.append((p.x, p.y, p.z))
+            state = ls.state
+            cells.append((t, s, state if 0 <= state <= _MAX_SIGNAL else 0))
+    state = np.zeros((horizon, len(columns)), dtype=np.uint8)
+    if cells:
+        c = np.array(cells, dtype=np.int64)
+        state[c[:, 0], c[:, 1]] = c[:, 2]
+    lanes = np.array([lane_piece[lane] for lane in columns], dtype=np.int32)
+    stops = (np.array(stop_points, dtype=np.float64).reshape(-1, 3) - origin).astype(np.float32)
+    if not np.isfinite(stops).all():
+        raise SkipScenario("non-finite values", "traffic signal stop point is not finite")
+    return lanes, stops, state, len(dropped)
+
+
+# ------------------------------------------------------------------------------------------------------------
+# Entry points
+# ------------------------------------------------------------------------------------------------------------
+
+
+def _load(item: str) -> tuple[bytes, str]:
+    try:
+        path, index, offset, length, problem = parse_item(item)
+    except ValueError as exc:
+        raise SkipScenario("not a WOMD record item", str(exc)) from exc
+    if problem is not None:
+        kind, _, at = problem.partition("@")
+        reason = "truncated file" if kind == "truncated-file" else "corrupt record"
+        raise SkipScenario(reason, f"{path} record {index} at byte {at}: "
+                           + ("the file ends inside this record" if reason == "truncated file" else
+                              "length CRC mismatch, the rest of the file cannot be framed"))
+    where = f"{path} record {index}"
+    try:
+        return read_record(path, offset, length, index), where
+    except RecordError as exc:
+        raise SkipScenario(exc.kind, str(exc)) from exc
+    except OSError as exc:
+        raise SkipScenario("unreadable file", f"{where}: {exc}") from exc
+
+
+def read_scenario(item: str | Path, split: str, config: ConvertConfig) -> tuple[Scenario, TrackStats]:
+    """Convert the record named by `item` (`<path>#<index>@<offset>+<length>`, see discover.py)."""
+    with gc_paused():
+        data, where = _load(str(item))
+        return scenario_from_proto(data, split, config, where)
+
+
+def _parse(data: bytes, where: str) -> scenario_pb2.Scenario:
+    try:
+        proto = scenario_pb2.Scenario.FromString(data)
+    except DecodeError as exc:
+        if looks_like_tf_example(data):
+            raise SkipScenario("tf.Example records", f"{where} is a tf.train.Example (WOMD's tf_example format); "
+                               f"convert the scenario TFRecords instead") from exc
+        raise SkipScenario("not a Scenario proto", f"{where}: {exc}") from exc
+    if not proto.tracks and not proto.map_features:
+        if looks_like_tf_example(data):
+            raise SkipScenario("tf.Example records", f"{where} is a tf.train.Example (WOMD's tf_example format); "
+                               f"convert the scenario TFRecords instead")
+        raise SkipScenario("empty scenario", f"{where}: no tracks and no map features")
+    return proto
+
+
+def scenario_from_proto(data: bytes, split: str, config: ConvertConfig, where: str = "record"
+                        ) -> tuple[Scenario, TrackStats]:
+    """The conversion proper, from a record's bytes (the reader above adds the framing)."""
+    proto = _parse(data, where)
+    sid = proto.scenario_id or where
+    timestamps = np.array(proto.timestamps_seconds, dtype=np.float64)
+    num_steps = len(timestamps)
+    if num_steps < 2:
+        raise SkipScenario("too few timestamps", f"{where}: scenario {sid} has {num_steps}")
+    if not np.isfinite(timestamps).all() or np.abs(np.diff(timestamps) - NATIVE_DT_S).max() > DT_TOLERANCE_S:
+        raise SkipScenario("timestamps not 10 Hz", f"{where}: scenario {sid} steps "
+                           f"{np.diff(timestamps).min():.5f}..{np.diff(timestamps).max():.5f} s")
+    current = int(proto.current_time_index)
+    if not 0 <= current < num_steps:
+        raise SkipScenario("current step out of range", f"{where}: current_time_index {current}, {num_steps} steps")
+    if num_steps > config.horizon:
+        raise SkipScenario("longer than horizon", f"{where}: {num_steps} steps > --horizon {config.horizon}")
+    if not proto.tracks:
+        raise SkipScenario("empty scenario", f"{where}: scenario {sid} has no tracks")
+    buf_np = np.concatenate([np.frombuffer(data, dtype=np.uint8), np.zeros(64, dtype=np.uint8)])  # gathers may overrun
+    try:
+        track_pos, feature_pos = _locate(data)
+    except (ValueError, IndexError):  # protobuf accepted it, our walker did not: use the slow path throughout
+        track_pos, feature_pos = [], []
+    s = _track_arrays(proto, buf_np, track_pos, num_steps, where)
+    valid = s["valid"]
+    num_tracks = len(proto.tracks)
+    sdc = int(proto.sdc_track_index)
+    if not 0 <= sdc < num_tracks:
+        raise SkipScenario("sdc_track_index out of range", f"{where}: {sdc} with {num_tracks} tracks")
+    if not valid[sdc, current]:
+        raise SkipScenario("sdc not valid at the current step", f"{where}: scenario {sid}")
+    fields = ("center_x", "center_y", "center_z", "heading", "velocity_x", "velocity_y", "length", "width", "height")
+    for name in fields:
+        if not np.isfinite(s[name][valid]).all():
+            a, t = np.argwhere(valid & ~np.isfinite(s[name]))[0].tolist()
+            raise SkipScenario("non-finite values", f"{where}: track {proto.tracks[a].id} step {t} {name}")
+    origin = np.array([s["center_x"][sdc, current], s["center_y"][sdc, current], s["center_z"][sdc, current]])
+
+    track_ids = [t.id for t in proto.tracks]
+    is_ego = np.zeros(num_tracks, dtype=bool)
+    is_ego[sdc] = True
+    category = np.full(num_tracks, TrackCategory.UNSCORED, dtype=np.uint8)
+    difficulty = np.zeros(num_tracks, dtype=np.uint8)
+    for required in proto.tracks_to_predict:
+        if not 0 <= required.track_index < num_tracks:
+            raise SkipScenario("tracks_to_predict out of range", f"{where}: index {required.track_index}")
+        category[required.track_index] = TrackCategory.SCORED
+        difficulty[required.track_index] = required.difficulty
+    interest_ids = set(proto.objects_of_interest)
+    is_interest = np.array([t in interest_ids for t in track_ids], dtype=bool)
+    types = np.array([t.object_type for t in proto.tracks], dtype=np.int64)
+    agent_type = np.where((types >= 0) & (types < len(_AGENT_TYPES)), _AGENT_TYPES[np.clip(types, 0, 4)],
+                          AgentType.UNKNOWN).astype(np.uint8)
+
+    # The sdc and the tracks to predict stay whatever their length: they are what WOMD scores.
+    keep, stats = select_tracks(valid, is_ego | (category == TrackCategory.SCORED), config.track_filter)
+    horizon = config.horizon
+    num_kept = int(keep.sum())
+    v = valid[keep]
+    mask3 = v[:, :, None]
+
+    def pad(values: np.ndarray) -> np.ndarray:
+        out = np.zeros((num_kept, horizon, *values.shape[2:]), dtype=np.float32)
+        out[:, :num_steps] = values
+        return out
+
+    position = pad(np.where(mask3, np.stack([s["center_x"][keep] - origin[0], s["center_y"][keep] - origin[1],
+                                             s["center_z"][keep] - origin[2]], axis=-1), 0.0))
+    heading_raw = s["heading"][keep].astype(np.float64)
+    heading = pad(np.where(v, np.mod(heading_raw + np.pi, 2 * np.pi) - np.pi, 0.0))
+    velocity = pad(np.where(mask3, np.stack([s["velocity_x"][keep], s["velocity_y"][keep]], axis=-1), 0.0))
+    size = pad(np.where(mask3, np.stack([s["length"][keep], s["width"][keep], s["height"][keep]], axis=-1), 0.0))
+    valid_out = np.zeros((num_kept, horizon), dtype=bool)
+    valid_out[:, :num_steps] = v
+
+    map_arrays = build_map(proto, data, buf_np, feature_pos, origin, config, where)
+    lane_piece = map_arrays.pop("_lane_piece")
+    signal_lane, signal_stop, signal_state, dropped = _signals(proto, lane_piece, origin, horizon, num_steps)
+    attributes = {"sdc_track_index": str(sdc)}
+    if dropped:
+        attributes["signals_without_lane"] = str(dropped)
+
+    scenario = Scenario(
+        schema_version=SCHEMA_VERSION,
+        dataset=DATASET,
+        source_version=SOURCE_VERSION,
+        split=split,
+        scenario_id=str(sid),
+        dt=NATIVE_DT_S,
+        num_native_steps=num_steps,
+        current_step=current,
+        horizon=horizon,
+        origin=origin,
+        map_spacing_m=config.map_spacing_m,
+        track_filter=config.track_filter,
+        field_sources={"position_z": FieldSource.SOURCE, "heading": FieldSource.SOURCE,
+                       "velocity": FieldSource.SOURCE, "size": FieldSource.SOURCE},
+        converter=config.converter_meta(),
+        source_attributes=attributes,
+        track_id=[str(track_ids[i]) for i in np.flatnonzero(keep)],
+        agent_type=agent_type[keep],
+        category=category[keep],
+        is_ego=is_ego[keep],
+        is_focal=np.zeros(num_kept, dtype=bool),
+        is_interest=is_interest[keep],
+        difficulty=difficulty[keep],
+        position=position,
+        heading=heading,
+        velocity=velocity,
+        size=size,
+        valid=valid_out,
+        signal_lane=signal_lane,
+        signal_stop_point=signal_stop,
+        signal_state=signal_state,
+        **map_arrays,
+    )
+    return scenario, stats

@@ -1,0 +1,303 @@
+"""WOMD converter: the real record against direct scenario_pb2 parsing, TFRecord framing faults, generated samples."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import struct
+from collections import Counter
+from pathlib import Path
+
+import crc32c
+import numpy as np
+import pytest
+from smartpretrain.convert.config import ConvertConfig
+from smartpretrain.convert.errors import SkipScenario
+from smartpretrain.convert.waymo import tfrecord
+from smartpretrain.convert.waymo.discover import discover
+from smartpretrain.convert.waymo.read import GAP_SPLIT_M, read_scenario, scenario_from_proto
+from smartpretrain.convert.waymo.write import write_sample
+from smartpretrain.schema import EdgeType, PolylineType, SignalState, TrackCategory, validate
+from waymo_open_dataset.protos import scenario_pb2
+
+CONFIG_ALL = ConvertConfig("waymo", track_filter="all")
+_KIND_TO_TYPE = {"lane": PolylineType.LANE_CENTERLINE, "road_line": PolylineType.ROAD_LINE,
+                 "road_edge": PolylineType.ROAD_EDGE, "stop_sign": PolylineType.STOP_SIGN,
+                 "crosswalk": PolylineType.CROSSWALK, "speed_bump": PolylineType.SPEED_BUMP,
+                 "driveway": PolylineType.DRIVEWAY}
+
+
+def _masked(data: bytes) -> int:  # independent of the module under test
+    crc = crc32c.crc32c(data)
+    return (((crc >> 15) | (crc << 17)) + 0xA282EAD8) & 0xFFFFFFFF
+
+
+@pytest.fixture(scope="module")
+def real_record(real_data_dir: Path) -> Path:
+    path = real_data_dir / "waymo" / "training" / "motion_data_one_scenario.tfrecord"
+    if not path.is_file():
+        pytest.skip(f"no WOMD sample at {path}")
+    return path
+
+
+@pytest.fixture(scope="module")
+def real(real_record: Path):  # noqa: ANN201
+    data = real_record.read_bytes()
+    (length,) = struct.unpack("<Q", data[:8])
+    proto = scenario_pb2.Scenario.FromString(data[12:12 + length])
+    item = discover(real_record)["training"][0]
+    return proto, read_scenario(item, "training", CONFIG_ALL)[0]
+
+
+@pytest.fixture(scope="module")
+def sample_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = tmp_path_factory.mktemp("womd-sample")
+    write_sample(root / "training", 10, seed=3, progress=False, per_file=4)
+    return root
+
+
+def _feature_points(feature) -> list:  # noqa: ANN001
+    kind = feature.WhichOneof("feature_data")
+    message = getattr(feature, kind)
+    if kind == "stop_sign":
+        return [message.position]
+    return list(message.polygon if kind in ("crosswalk", "speed_bump", "driveway") else message.polyline)
+
+
+# ------------------------------------------------------------------------------------------------ real record
+
+
+def test_real_counts_match_the_proto(real) -> None:  # noqa: ANN001
+    proto, sc = real
+    validate(sc)
+    assert sc.num_agents == len(proto.tracks) == 83
+    assert len(proto.map_features) == 301
+    assert set(sc.polyline_source_id.tolist()) == {f.id for f in proto.map_features}
+    want = Counter(_KIND_TO_TYPE[f.WhichOneof("feature_data")] for f in proto.map_features)
+    got = Counter()  # features per type: a split feature's pieces share one source id
+    for t, _fid in set(zip(sc.polyline_type.tolist(), sc.polyline_source_id.tolist())):
+        got[PolylineType(t)] += 1
+    assert got == want
+    assert sc.num_native_steps == len(proto.timestamps_seconds) == 91
+    assert sc.current_step == proto.current_time_index == 10
+    assert sc.scenario_id == proto.scenario_id
+
+
+def test_real_tracks_equal_the_proto(real) -> None:  # noqa: ANN001
+    proto, sc = real
+    for a, track in enumerate(proto.tracks):
+        assert sc.track_id[a] == str(track.id)
+        valid = np.array([s.valid for s in track.states])
+        assert (sc.valid[a, :91] == valid).all() and not sc.valid[a, 91:].any()
+        xyz = np.array([(s.center_x, s.center_y, s.center_z) for s in track.states])[valid]
+        np.testing.assert_allclose(sc.position[a, :91][valid] + sc.origin, xyz, atol=1e-3)
+        size = np.array([(s.length, s.width, s.height) for s in track.states])[valid]
+        np.testing.assert_allclose(sc.size[a, :91][valid], size, atol=1e-5)
+        heading = np.array([s.heading for s in track.states])[valid]
+        diff = np.angle(np.exp(1j * (sc.heading[a, :91][valid] - heading)))
+        assert np.abs(diff).max(initial=0) < 1e-4
+        vel = np.array([(s.velocity_x, s.velocity_y) for s in track.states])[valid]
+        np.testing.assert_allclose(sc.velocity[a, :91][valid], vel, atol=1e-4)
+    assert np.flatnonzero(sc.is_ego).tolist() == [proto.sdc_track_index]
+    scored = {r.track_index: r.difficulty for r in proto.tracks_to_predict}
+    assert set(np.flatnonzero(sc.category == TrackCategory.SCORED).tolist()) == set(scored)
+    assert {i: int(sc.difficulty[i]) for i in scored} == scored
+    assert sc.difficulty[[i for i in range(83) if i not in scored]].max() == 0
+    interest = set(proto.objects_of_interest)
+    assert [t in {str(i) for i in interest} for t in sc.track_id] == sc.is_interest.tolist()
+
+
+def test_real_map_geometry(real) -> None:  # noqa: ANN001
+    proto, sc = real
+    single = [f.id for f in proto.map_features if f.HasField("lane") and len(f.lane.polyline) == 1]
+    assert single, "the sample has a single-point lane"
+    for fid in single:
+        (m,) = np.flatnonzero(sc.polyline_source_id == fid)
+        assert len(sc.polyline(m)) == 1
+        p = next(f for f in proto.map_features if f.id == fid).lane.polyline[0]
+        np.testing.assert_allclose(sc.polyline(m)[0] + sc.origin, [p.x, p.y, p.z], atol=1e-3)
+    # every polyline's end points are the source's (first and last point of its piece)
+    for f in proto.map_features:
+        pts = np.array([(p.x, p.y, p.z) for p in _feature_points(f)])
+        pieces = np.flatnonzero(sc.polyline_source_id == f.id)
+        np.testing.assert_allclose(sc.polyline(pieces[0])[0] + sc.origin, pts[0], atol=1e-3)
+        if f.WhichOneof("feature_data") not in ("crosswalk", "speed_bump", "driveway"):
+            np.testing.assert_allclose(sc.polyline(pieces[-1])[-1] + sc.origin, pts[-1], atol=1e-3)
+        gaps = np.linalg.norm(np.diff(pts[:, :2], axis=0), axis=1) if len(pts) > 1 else np.zeros(0)
+        splittable = f.WhichOneof("feature_data") in ("lane", "road_line", "road_edge")
+        assert len(pieces) == 1 + (int((gaps > GAP_SPLIT_M).sum()) if splittable else 0)
+    # lane links survive, by source id
+    index_of = {int(fid): int(np.flatnonzero(sc.polyline_source_id == fid)[0]) for fid in set(
+        sc.polyline_source_id.tolist())}
+    edges = {(int(s), int(t), int(d)) for (s, d), t in zip(sc.edge_index.tolist(), sc.edge_type.tolist())}
+    ids = {f.id for f in proto.map_features}
+    for f in proto.map_features:
+        if f.HasField("lane"):
+            for exit_id in f.lane.exit_lanes:
+                if exit_id in ids:
+                    assert (index_of[f.id], EdgeType.SUCCESSOR, index_of[exit_id]) in edges
+            for b in f.lane.left_boundaries:
+                assert (index_of[f.id], EdgeType.LEFT_BOUNDARY, index_of[b.boundary_feature_id]) in edges
+        if f.HasField("stop_sign"):
+            for lane in f.stop_sign.lane:
+                assert (index_of[f.id], EdgeType.CONTROLS, index_of[lane]) in edges
+    # signals: one per lane with a state, states per step as in the proto
+    lanes = list(dict.fromkeys(ls.lane for d in proto.dynamic_map_states for ls in d.lane_states))
+    assert [int(sc.polyline_source_id[i]) for i in sc.signal_lane] == lanes
+    for t, d in enumerate(proto.dynamic_map_states):
+        for ls in d.lane_states:
+            assert sc.signal_state[t, lanes.index(ls.lane)] == ls.state
+
+
+def test_real_complete_policy_and_unknown_fields(real, real_record: Path) -> None:  # noqa: ANN001
+    proto, full = real
+    data = proto.SerializeToString()
+    unknown = bytes([(15 << 3) | 2, 3]) + b"abc"  # field 15, length-delimited: in neither public message
+    sc, stats = scenario_from_proto(data + unknown, "training", ConvertConfig("waymo"))
+    validate(sc)
+    complete = {i for i, t in enumerate(proto.tracks) if all(st.valid for st in t.states)}
+    always = {proto.sdc_track_index} | {r.track_index for r in proto.tracks_to_predict}
+    assert stats.complete == len(complete) == 24
+    assert sorted(sc.track_id) == sorted(str(proto.tracks[i].id) for i in complete | always)
+    # an unknown field inside a state changes the wire shape: the slow path must give the same values
+    proto2 = scenario_pb2.Scenario.FromString(data)
+    state = proto2.tracks[0].states[5]
+    state_bytes = state.SerializeToString() + unknown
+    state.Clear()
+    state.MergeFromString(state_bytes)
+    sc2, _ = scenario_from_proto(proto2.SerializeToString(), "training", CONFIG_ALL)
+    np.testing.assert_array_equal(sc2.position, full.position)
+    np.testing.assert_array_equal(sc2.map_points, full.map_points)
+
+
+# ---------------------------------------------------------------------------------------------------- framing
+
+
+def test_writer_framing_matches_independent_crc(tmp_path: Path) -> None:
+    records = [b"", b"x" * 1000, bytes(range(256))]
+    path = tfrecord.write_records(tmp_path / "f.tfrecord", records)
+    data = path.read_bytes()
+    pos, out = 0, []
+    while pos < len(data):
+        (n,) = struct.unpack_from("<Q", data, pos)
+        assert struct.unpack_from("<I", data, pos + 8)[0] == _masked(data[pos:pos + 8])
+        body = data[pos + 12:pos + 12 + n]
+        assert struct.unpack_from("<I", data, pos + 12 + n)[0] == _masked(body)
+        out.append(body)
+        pos += 16 + n
+    assert out == records == tfrecord.read_records(path)
+    assert not list(tmp_path.glob(".*tmp*"))
+
+
+def _convert(sp_convert, src: Path, out: Path) -> dict:  # noqa: ANN001
+    result = sp_convert("waymo", src, "--out", out, "--tracks", "all", "--quiet")
+    assert result.exit_code == 0, result.output
+    return json.loads((out / "waymo" / "training" / "manifest.json").read_text())
+
+
+def _skipped(out: Path) -> list[dict]:
+    return [json.loads(line) for line in (out / "waymo" / "training" / "skipped.jsonl").read_text().splitlines()]
+
+
+def test_flipped_data_byte_is_caught_and_the_rest_converts(sample_dir: Path, tmp_path: Path, sp_convert) -> None:  # noqa: ANN001
+    src = tmp_path / "training"
+    shutil.copytree(sample_dir / "training", src)
+    path = sorted(src.iterdir())[0]
+    refs, _ = tfrecord.scan(path)
+    data = bytearray(path.read_bytes())
+    data[refs[1].offset + 12 + 100] ^= 0x40
+    path.write_bytes(bytes(data))
+    manifest = _convert(sp_convert, src, tmp_path / "out")
+    assert manifest["counts"] == {"found": 10, "written": 9, "skipped": 1}
+    (skip,) = _skipped(tmp_path / "out")
+    assert skip["reason"] == "corrupt record" and f"{path} record 1 at byte {refs[1].offset}" in skip["detail"]
+
+
+def test_flipped_length_byte_and_truncation(sample_dir: Path, tmp_path: Path, sp_convert) -> None:  # noqa: ANN001
+    src = tmp_path / "training"
+    shutil.copytree(sample_dir / "training", src)
+    first, second = sorted(src.iterdir())[:2]
+    refs, _ = tfrecord.scan(first)
+    data = bytearray(first.read_bytes())
+    data[refs[2].offset + 1] ^= 0x01  # record 2's length: framing lost from there on
+    first.write_bytes(bytes(data))
+    refs2, _ = tfrecord.scan(second)
+    second.write_bytes(second.read_bytes()[: refs2[3].offset + 40])  # cut inside record 3
+    assert tfrecord.scan(first)[1][0].kind == "corrupt length"
+    assert tfrecord.scan(second)[1][0].kind == "truncated file"
+    manifest = _convert(sp_convert, src, tmp_path / "out")
+    counts = manifest["counts"]
+    assert counts["found"] == counts["written"] + counts["skipped"]
+    # file 0: records 0-1 written, 2 reported (record 3 lies beyond the lost framing: unreachable, not counted);
+    # file 1: records 0-2 written, 3 reported; file 2: both written
+    assert counts == {"found": 9, "written": 7, "skipped": 2}
+    reasons = {s["reason"]: s["detail"] for s in _skipped(tmp_path / "out")}
+    assert f"{first} record 2 at byte {refs[2].offset}" in reasons["corrupt record"]
+    assert f"{second} record 3 at byte {refs2[3].offset}" in reasons["truncated file"]
+
+
+def _tf_example(features: dict[str, bytes]) -> bytes:
+    """A tf.train.Example built by hand: {1: Features{1: entry{1: key, 2: Feature{1: BytesList{1: value}}}}}."""
+    def field(number: int, payload: bytes) -> bytes:
+        return bytes([(number << 3) | 2]) + _varint(len(payload)) + payload
+
+    entries = b"".join(field(1, field(1, k.encode()) + field(2, field(1, field(1, v)))) for k, v in features.items())
+    return field(1, entries)
+
+
+def _varint(n: int) -> bytes:
+    out = bytearray()
+    while True:
+        out.append((n & 0x7F) | (0x80 if n > 0x7F else 0))
+        n >>= 7
+        if not n:
+            return bytes(out)
+
+
+def test_tf_example_file_is_refused(tmp_path: Path, sp_convert, real) -> None:  # noqa: ANN001
+    example = _tf_example({"scenario/id": b"abc", "state/x": b"\x00" * 400})
+    assert tfrecord.looks_like_tf_example(example)
+    assert not tfrecord.looks_like_tf_example(real[0].SerializeToString())
+    path = tfrecord.write_records(tmp_path / "training" / "training_tfexample.tfrecord-00000-of-00001", [example])
+    with pytest.raises(ValueError, match="tf.Example"):
+        discover(path)
+    result = sp_convert("waymo", tmp_path / "training", "--out", tmp_path / "out", "--quiet")
+    assert result.exit_code == 2 and "tf.Example" in result.output
+    with pytest.raises(SkipScenario, match="tf.Example"):
+        scenario_from_proto(example, "training", CONFIG_ALL)
+
+
+# ------------------------------------------------------------------------------------------ generated samples
+
+
+def test_generated_samples_convert_and_keep_signals(sample_dir: Path, tmp_path: Path, sp_convert) -> None:  # noqa: ANN001
+    files = sorted((sample_dir / "training").iterdir())
+    assert [len(tfrecord.read_records(f)) for f in files] == [4, 4, 2]
+    again = write_sample(tmp_path / "again", 10, seed=3, progress=False, per_file=4)
+    assert [p.read_bytes() for p in again] == [f.read_bytes() for f in files]
+    items = discover(sample_dir)["training"]
+    assert items == sorted(items) and len(items) == 10
+    for item in items[:3]:
+        sc, _ = read_scenario(item, "training", CONFIG_ALL)
+        validate(sc)
+        assert sc.num_native_steps == 91 and sc.current_step == 10
+        assert sc.signal_lane.size > 0
+        states = set(np.unique(sc.signal_state[:91]).tolist())
+        assert {SignalState.GO, SignalState.STOP} <= states or {SignalState.GO, SignalState.CAUTION} <= states
+        assert not sc.signal_state[91:].any()
+        assert (sc.polyline_type[sc.signal_lane] == PolylineType.LANE_CENTERLINE).all()
+        kinds = set(sc.polyline_type.tolist())
+        assert {PolylineType.STOP_SIGN, PolylineType.SPEED_BUMP, PolylineType.DRIVEWAY, PolylineType.CROSSWALK,
+                PolylineType.ROAD_LINE, PolylineType.ROAD_EDGE} <= kinds
+        assert (sc.category == TrackCategory.SCORED).sum() >= 1 and sc.is_ego.sum() == 1
+    manifest = _convert(sp_convert, sample_dir / "training", tmp_path / "out")
+    assert manifest["counts"] == {"found": 10, "written": 10, "skipped": 0}
+    assert manifest["complete"]
+
+
+def test_testing_split_has_history_only(tmp_path: Path) -> None:
+    write_sample(tmp_path / "testing", 2, seed=1, split="testing", progress=False)
+    for item in discover(tmp_path / "testing")["testing"]:
+        sc, _ = read_scenario(item, "testing", ConvertConfig("waymo"))
+        validate(sc)
+        assert sc.num_native_steps == 11 and sc.current_step == 10
