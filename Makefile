@@ -9,7 +9,7 @@ DEMO   ?= demo
 
 help:
 	@echo "make install   create $(VENV) (torch CPU wheel first, then the package with test extras and WOMD protos)"
-	@echo "make demo      generate a small native Argoverse 2 sample, convert it, validate and list the shards"
+	@echo "make demo      generate small native AV1/AV2/WOMD samples, convert them, validate and list the shards"
 	@echo "make test      run the test suite (pytest)"
 	@echo "make lint      ruff"
 	@echo "make bench     conversion and codec benchmarks (prints ratios; minutes)"
@@ -33,7 +33,11 @@ lint:
 demo:
 	$(BIN)/sp-convert sample argoverse2 --out $(DEMO)/native/argoverse2 --scenarios 48 --seed 0
 	$(BIN)/sp-convert sample argoverse2 --out $(DEMO)/native/argoverse2 --scenarios 8 --seed 1000 --split val
+	$(BIN)/sp-convert sample argoverse1 --out $(DEMO)/native/argoverse1 --scenarios 32 --seed 0
+	$(BIN)/sp-convert sample waymo --out $(DEMO)/native/waymo --scenarios 32 --seed 0
 	$(BIN)/sp-convert argoverse2 $(DEMO)/native/argoverse2 --out $(DEMO)/shards --shard-size 16 --workers 2
+	$(BIN)/sp-convert argoverse1 $(DEMO)/native/argoverse1/train --map-dir $(DEMO)/native/argoverse1/maps --out $(DEMO)/shards --shard-size 16
+	$(BIN)/sp-convert waymo $(DEMO)/native/waymo/training --out $(DEMO)/shards --shard-size 16
 	$(BIN)/sp-shards validate $(DEMO)/shards
 	$(BIN)/sp-shards ls $(DEMO)/shards
 

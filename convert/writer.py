@@ -14,6 +14,7 @@ import json
 import multiprocessing
 import os
 import re
+import sys
 import tarfile
 import traceback
 from collections import Counter
@@ -201,13 +202,26 @@ class ConversionResult:
     reused: int
 
 
+def _worker_context(dataset: str) -> multiprocessing.context.BaseContext:
+    """fork where it is safe (fastest: workers start warm); forkserver once polars is loaded in this process.
+
+    polars' thread pool does not survive a fork of a process that has used it, and a forked child can hang (seen
+    when a notebook reads with polars, then converts with workers). The forkserver imports the reader once (and
+    pandas, which pyarrow's numpy conversion pulls in), so the workers it forks skip ~1 s of imports.
+    """
+    if "polars" not in sys.modules and "fork" in multiprocessing.get_all_start_methods():
+        return multiprocessing.get_context("fork")
+    context = multiprocessing.get_context("forkserver")
+    context.set_forkserver_preload(["pandas", "smartpretrain.convert.writer", f"smartpretrain.convert.{dataset}.read"])
+    return context
+
+
 def _run(tasks: list[ShardTask], workers: int) -> Iterator[dict]:
     if workers <= 1 or len(tasks) <= 1:
         yield from map(convert_shard, tasks)
         return
-    # forkserver, not fork: polars' (and pyarrow's) thread pools do not survive a fork of a process that has used
-    # them, and a forked child can hang (seen when a notebook reads with polars, then converts with workers).
-    with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("forkserver")) as pool:
+    context = _worker_context(tasks[0].config.dataset)
+    with ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool:
         yield from pool.map(convert_shard, tasks, chunksize=1)
 
 
