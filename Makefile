@@ -43,6 +43,8 @@ demo:
 
 bench:
 	$(BIN)/python bench/convert_av2.py
+	$(BIN)/python bench/convert_av1.py
+	$(BIN)/python bench/convert_waymo.py
 	$(BIN)/python bench/codec.py
 
 clean-demo:
