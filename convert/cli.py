@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Annotated
 
 import typer
 
@@ -55,93 +56,81 @@ def _convert(dataset: str, src: Path, out: Path, split: str | None, config: Conv
         typer.echo(format_summary(result))
 
 
-_OUT_HELP = "Output root; shards go to OUT/<dataset>/<split>/."
-_SPLIT_HELP = "Split name when SRC is one split folder (default: the folder's name)."
-_SPACING_HELP = "Resample every map polyline to this spacing, metres (shape kept within 5 cm)."
-_HORIZON_HELP = "Pad every trajectory to this many steps (one T for every dataset, so shard sets mix)."
-_TRACKS_HELP = ("'complete': keep only tracks valid on every native step (plus the focal/ego/scored ones), "
-                "for pre-training; 'all': keep every track.")
-_PART_HELP = "i/n (0 <= i < n): convert only shards whose index % n == i, for job arrays."
+# The options every converter shares, declared once (typer reads them from the Annotated types).
+OutOpt = Annotated[Path, typer.Option("--out", "-o", help="Output root; shards go to OUT/<dataset>/<split>/.")]
+SplitOpt = Annotated[str | None, typer.Option(help="Split name when SRC is one split folder (default: its name).")]
+SpacingOpt = Annotated[float, typer.Option(help="Resample every map polyline to this spacing, metres (shape kept "
+                                                "within 5 cm).")]
+HorizonOpt = Annotated[int, typer.Option(help="Pad every trajectory to this many steps (one T for every dataset, "
+                                              "so shard sets mix).")]
+TracksOpt = Annotated[str, typer.Option(help="'complete': keep only tracks valid on every native step (plus the "
+                                             "focal/ego/scored ones), for pre-training; 'all': keep every track.")]
+ShardSizeOpt = Annotated[int, typer.Option(help="Scenarios per shard.")]
+WorkersOpt = Annotated[int, typer.Option(help="Processes; each converts whole shards.")]
+PartOpt = Annotated[str, typer.Option(help="i/n (0 <= i < n): convert only shards whose index % n == i, for job "
+                                           "arrays.")]
+CodecOpt = Annotated[str, typer.Option(help=f"Array compression: {', '.join(CODECS)}.")]
+QuietOpt = Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")]
 
 
-def _config(dataset: str, *, codec: str, **options: object) -> ConvertConfig:
+def _run_converter(dataset: str, src: Path, out: Path, split: str | None, map_spacing: float, horizon: int,
+                   tracks: str, shard_size: int, workers: int, part: str, codec: str, quiet: bool,
+                   **dataset_options: object) -> None:
     if codec not in CODECS:
         raise typer.BadParameter(f"--codec must be one of {', '.join(CODECS)}")
     try:
-        return ConvertConfig(dataset, codec=codec, **options)
+        config = ConvertConfig(dataset, map_spacing_m=map_spacing, horizon=horizon, track_filter=tracks,
+                               shard_size=shard_size, codec=codec, **dataset_options)
     except ValueError as exc:
         raise typer.BadParameter(str(exc)) from exc
+    _convert(dataset, src, out, split, config, workers, part, quiet)
 
 
 @app.command("argoverse2")
 def argoverse2(
-    src: Path = typer.Argument(..., help="An AV2 split folder of <id>/scenario_<id>.parquet + "
-                                         "log_map_archive_<id>.json, or a folder of split folders.",
-                               exists=True, file_okay=False),
-    out: Path = typer.Option(Path("shards"), "--out", "-o", help=_OUT_HELP),
-    split: str = typer.Option(None, help=_SPLIT_HELP),
-    map_spacing: float = typer.Option(1.0, help=_SPACING_HELP),
-    horizon: int = typer.Option(DEFAULT_HORIZON, help=_HORIZON_HELP),
-    tracks: str = typer.Option("complete", help=_TRACKS_HELP),
-    shard_size: int = typer.Option(256, help="Scenarios per shard."),
-    workers: int = typer.Option(1, help="Processes; each converts whole shards."),
-    part: str = typer.Option("0/1", help=_PART_HELP),
-    codec: str = typer.Option(DEFAULT_CODEC, help=f"Array compression: {', '.join(CODECS)}."),
-    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
+    src: Annotated[Path, typer.Argument(help="An AV2 split folder of <id>/scenario_<id>.parquet + "
+                                             "log_map_archive_<id>.json, or a folder of split folders.",
+                                        exists=True, file_okay=False)],
+    out: OutOpt = Path("shards"), split: SplitOpt = None, map_spacing: SpacingOpt = 1.0,
+    horizon: HorizonOpt = DEFAULT_HORIZON, tracks: TracksOpt = "complete", shard_size: ShardSizeOpt = 256,
+    workers: WorkersOpt = 1, part: PartOpt = "0/1", codec: CodecOpt = DEFAULT_CODEC, quiet: QuietOpt = False,
 ) -> None:
     """Convert Argoverse 2 motion-forecasting scenarios (110 steps at 10 Hz; 50 in the test split)."""
-    config = _config("argoverse2", map_spacing_m=map_spacing, horizon=horizon, track_filter=tracks,
-                     shard_size=shard_size, codec=codec)
-    _convert("argoverse2", src, out, split, config, workers, part, quiet)
+    _run_converter("argoverse2", src, out, split, map_spacing, horizon, tracks, shard_size, workers, part, codec,
+                   quiet)
 
 
 @app.command("argoverse1")
 def argoverse1(
-    src: Path = typer.Argument(..., help="An AV1 split folder of <seq>.csv files (or its data/ folder), or a "
-                                         "folder of split folders.", exists=True, file_okay=False),
-    map_dir: Path = typer.Option(..., "--map-dir", help="Folder with the city vector maps "
-                                 "(pruned_argoverse_MIA_10316_vector_map.xml, pruned_argoverse_PIT_10314_...).",
-                                 exists=True, file_okay=False),
-    out: Path = typer.Option(Path("shards"), "--out", "-o", help=_OUT_HELP),
-    split: str = typer.Option(None, help=_SPLIT_HELP),
-    map_radius: float = typer.Option(100.0, help="Keep lanes within this many metres of any agent position."),
-    map_spacing: float = typer.Option(1.0, help=_SPACING_HELP),
-    horizon: int = typer.Option(DEFAULT_HORIZON, help=_HORIZON_HELP),
-    tracks: str = typer.Option("complete", help=_TRACKS_HELP),
-    shard_size: int = typer.Option(256, help="Scenarios per shard."),
-    workers: int = typer.Option(1, help="Processes; each converts whole shards."),
-    part: str = typer.Option("0/1", help=_PART_HELP),
-    codec: str = typer.Option(DEFAULT_CODEC, help=f"Array compression: {', '.join(CODECS)}."),
-    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
+    src: Annotated[Path, typer.Argument(help="An AV1 split folder of <seq>.csv files (or its data/ folder), or a "
+                                             "folder of split folders.", exists=True, file_okay=False)],
+    map_dir: Annotated[Path, typer.Option("--map-dir", help="Folder with the city vector maps "
+                                          "(pruned_argoverse_MIA_10316_vector_map.xml, "
+                                          "pruned_argoverse_PIT_10314_vector_map.xml).",
+                                          exists=True, file_okay=False)],
+    map_radius: Annotated[float, typer.Option(help="Keep lanes within this many metres of any agent position.")
+                          ] = 100.0,
+    out: OutOpt = Path("shards"), split: SplitOpt = None, map_spacing: SpacingOpt = 1.0,
+    horizon: HorizonOpt = DEFAULT_HORIZON, tracks: TracksOpt = "complete", shard_size: ShardSizeOpt = 256,
+    workers: WorkersOpt = 1, part: PartOpt = "0/1", codec: CodecOpt = DEFAULT_CODEC, quiet: QuietOpt = False,
 ) -> None:
     """Convert Argoverse 1 forecasting sequences (50 steps at 10 Hz; 20 in test_obs) with cropped city maps."""
     from .argoverse1.city_map import map_fingerprint
 
-    config = _config("argoverse1", map_spacing_m=map_spacing, horizon=horizon, track_filter=tracks,
-                     shard_size=shard_size, codec=codec, map_radius_m=map_radius, map_dir=str(map_dir),
-                     map_fingerprint=map_fingerprint(map_dir))
-    _convert("argoverse1", src, out, split, config, workers, part, quiet)
+    _run_converter("argoverse1", src, out, split, map_spacing, horizon, tracks, shard_size, workers, part, codec,
+                   quiet, map_radius_m=map_radius, map_dir=str(map_dir), map_fingerprint=map_fingerprint(map_dir))
 
 
 @app.command("waymo")
 def waymo(
-    src: Path = typer.Argument(..., help="A folder of TFRecord files of Scenario protos (or one file), or a "
-                                         "folder of split folders.", exists=True),
-    out: Path = typer.Option(Path("shards"), "--out", "-o", help=_OUT_HELP),
-    split: str = typer.Option(None, help=_SPLIT_HELP),
-    map_spacing: float = typer.Option(1.0, help=_SPACING_HELP),
-    horizon: int = typer.Option(DEFAULT_HORIZON, help=_HORIZON_HELP),
-    tracks: str = typer.Option("complete", help=_TRACKS_HELP),
-    shard_size: int = typer.Option(256, help="Scenarios per shard."),
-    workers: int = typer.Option(1, help="Processes; each converts whole shards."),
-    part: str = typer.Option("0/1", help=_PART_HELP),
-    codec: str = typer.Option(DEFAULT_CODEC, help=f"Array compression: {', '.join(CODECS)}."),
-    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
+    src: Annotated[Path, typer.Argument(help="A folder of TFRecord files of Scenario protos (or one file, or a "
+                                             "glob), or a folder of split folders.")],
+    out: OutOpt = Path("shards"), split: SplitOpt = None, map_spacing: SpacingOpt = 1.0,
+    horizon: HorizonOpt = DEFAULT_HORIZON, tracks: TracksOpt = "complete", shard_size: ShardSizeOpt = 256,
+    workers: WorkersOpt = 1, part: PartOpt = "0/1", codec: CodecOpt = DEFAULT_CODEC, quiet: QuietOpt = False,
 ) -> None:
     """Convert Waymo Open Motion scenarios (91 steps at 10 Hz; 11 in the test split)."""
-    config = _config("waymo", map_spacing_m=map_spacing, horizon=horizon, track_filter=tracks,
-                     shard_size=shard_size, codec=codec)
-    _convert("waymo", src, out, split, config, workers, part, quiet)
+    _run_converter("waymo", src, out, split, map_spacing, horizon, tracks, shard_size, workers, part, codec, quiet)
 
 
 @sample_app.command("argoverse2")
