@@ -13,6 +13,11 @@ import numpy as np
 DEFAULT_TOLERANCE_M = 0.05
 
 
+def _row_norm(v: np.ndarray) -> np.ndarray:
+    """Euclidean norm of each row; einsum is several times faster than np.linalg.norm(axis=1) here."""
+    return np.sqrt(np.einsum("ij,ij->i", v, v))
+
+
 def _resample_uniform(points: np.ndarray, offsets: np.ndarray, spacing: float
                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Equal arc-length resampling of each polyline: points, offsets, and each source vertex's deviation.
@@ -21,7 +26,8 @@ def _resample_uniform(points: np.ndarray, offsets: np.ndarray, spacing: float
     arithmetic, is the cost.
     """
     num_lines = len(offsets) - 1
-    seg_len = np.linalg.norm(np.diff(points, axis=0), axis=1)
+    seg = np.diff(points, axis=0)
+    seg_len = _row_norm(seg)
     seg_len[offsets[1:-1] - 1] = 0.0  # steps between polylines are not segments
     arc = np.concatenate([[0.0], np.cumsum(seg_len)])  # global running arc length
     start_arc = arc[offsets[:-1]]
@@ -87,7 +93,7 @@ def _corners(points: np.ndarray, offsets: np.ndarray, spacing: float, tolerance:
         return is_corner
     incoming = points[1:-1] - points[:-2]
     outgoing = points[2:] - points[1:-1]
-    norms = np.linalg.norm(incoming, axis=1) * np.linalg.norm(outgoing, axis=1)
+    norms = _row_norm(incoming) * _row_norm(outgoing)
     cos_turn = np.divide(np.einsum("ij,ij->i", incoming, outgoing), norms, out=np.ones(len(norms)),
                          where=norms > 0)
     max_turn = 2 * np.arcsin(min(1.0, 2 * tolerance / spacing))

@@ -10,9 +10,8 @@ once. Every such record's tag bytes are checked first; a track or feature whose 
 shape (a missing or extra field, an unknown field, another field order) is read through the proto instead, so
 the fast path never changes a value, only the time.
 
-Tracks: every track, with `--tracks complete` only those valid on every native step plus the sdc (tracks to
-predict that are incomplete are dropped like AV2's scored tracks: the schema validator exempts only ego and focal
-tracks). position = center minus origin (origin = sdc center x, y, z at `current_time_index`), heading wrapped to
+Tracks: every track, with `--tracks complete` only those valid on every native step plus the sdc and the tracks
+to predict whatever their length (the schema validator exempts ego, focal and scored tracks). position = center minus origin (origin = sdc center x, y, z at `current_time_index`), heading wrapped to
 [-pi, pi), velocity, size (length, width, height) per valid step; all SOURCE. tracks_to_predict -> category SCORED
 and `difficulty` = the proto's DifficultyLevel as given (0 NONE, 1 LEVEL_1, 2 LEVEL_2; also 0 for every track that
 is not to be predicted, so `category` is what says "scored"); other tracks UNSCORED; objects_of_interest (track
