@@ -11,11 +11,12 @@ shape (a missing or extra field, an unknown field, another field order) is read 
 the fast path never changes a value, only the time.
 
 Tracks: every track, with `--tracks complete` only those valid on every native step plus the sdc and the tracks
-to predict whatever their length (the schema validator exempts ego, focal and scored tracks). position = center minus origin (origin = sdc center x, y, z at `current_time_index`), heading wrapped to
-[-pi, pi), velocity, size (length, width, height) per valid step; all SOURCE. tracks_to_predict -> category SCORED
-and `difficulty` = the proto's DifficultyLevel as given (0 NONE, 1 LEVEL_1, 2 LEVEL_2; also 0 for every track that
-is not to be predicted, so `category` is what says "scored"); other tracks UNSCORED; objects_of_interest (track
-ids) -> is_interest; sdc_track_index -> is_ego. WOMD has no focal track.
+to predict whatever their length (the schema validator exempts ego, focal and scored tracks). position = center
+minus origin (origin = sdc center x, y, z at `current_time_index`), heading wrapped to [-pi, pi), velocity, size
+(length, width, height) per valid step; all SOURCE. tracks_to_predict -> category SCORED and `difficulty` = the
+proto's DifficultyLevel as given (0 NONE, 1 LEVEL_1, 2 LEVEL_2; also 0 for every track that is not to be
+predicted, so `category` is what says "scored"); other tracks UNSCORED; objects_of_interest (track ids) ->
+is_interest; sdc_track_index -> is_ego. WOMD has no focal track.
 
 Map, in the order of `map_features` (a feature split at a gap gives consecutive polylines): lane -> LANE_CENTERLINE
 (lane_type FREEWAY / SURFACE_STREET / BIKE, NONE for undefined; speed_limit_mph -> m/s, NaN where absent or 0;

@@ -1,0 +1,134 @@
+"""Streaming throughput: ShardStream vs a raw sequential tarfile read of the same members (the limit), and window
+pairs/s with targets through DataLoader with 0/1/2 workers (if train/views.py provides `sample_pair`).
+
+Usage: .venv/bin/python bench/stream.py [--scenarios 400] [--history 50]
+Targets (issue 4): pairs/s in one process >= 0.25x the raw member read; 2 workers >= 1.6x one.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import hashlib
+import io
+import json
+import tarfile
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+from smartpretrain.convert.argoverse2.discover import discover
+from smartpretrain.convert.argoverse2.write import write_sample
+from smartpretrain.convert.config import ConvertConfig
+from smartpretrain.convert.writer import convert_split
+from smartpretrain.schema.codec import encode
+from smartpretrain.schema.shards import iter_scenarios
+from smartpretrain.train.stream import ShardStream
+from torch.utils.data import DataLoader, IterableDataset
+
+try:
+    from smartpretrain.train.views import sample_pair
+except ImportError:  # the views module is written separately
+    sample_pair = None
+
+
+def make_shards(root: Path, scenarios: int, distinct: int, shard_size: int) -> Path:
+    """`distinct` generated AV2 scenes converted for real, re-packed as `scenarios` copies with new ids."""
+    write_sample(root / "raw" / "train", distinct, seed=11, progress=False)
+    items = discover(root / "raw" / "train")["train"]
+    convert_split(items, root / "conv", "train", ConvertConfig("argoverse2", shard_size=64), progress=False)
+    base = [s.scenario for s in iter_scenarios(root / "conv")]
+    out = root / "set"
+    out.mkdir()
+    entries = []
+    for index, first in enumerate(range(0, scenarios, shard_size)):
+        buffer, members = io.BytesIO(), []
+        with tarfile.open(fileobj=buffer, mode="w", format=tarfile.PAX_FORMAT) as tar:
+            for n in range(first, min(first + shard_size, scenarios)):
+                blob = encode(dataclasses.replace(base[n % len(base)], scenario_id=f"copy-{n}"))
+                info = tarfile.TarInfo(f"argoverse2/train/copy-{n}.scenario.msgpack")
+                info.size = len(blob)
+                tar.addfile(info, io.BytesIO(blob))
+                members.append([info.name, tar.offset - len(blob) - (-len(blob) % tarfile.BLOCKSIZE), len(blob)])
+        data = buffer.getvalue()
+        (out / f"shard-{index:06d}.tar").write_bytes(data)
+        (out / f"shard-{index:06d}.json").write_text(json.dumps({"members": members}))
+        entries.append({"path": f"shard-{index:06d}.tar", "count": len(members), "bytes": len(data),
+                        "sha256": hashlib.sha256(data).hexdigest(), "index": f"shard-{index:06d}.json"})
+    manifest = {"format": "smartpretrain.shards", "schema_version": "1.0.0", "codec": "blosc2-zstd",
+                "dataset": "argoverse2", "split": "train", "counts": {"written": scenarios}, "shards": entries}
+    (out / "manifest.json").write_text(json.dumps(manifest))
+    return out
+
+
+def raw_read(folder: Path) -> int:
+    n = 0
+    for shard in sorted(folder.glob("shard-*.tar")):
+        with tarfile.open(shard, mode="r:") as tar:
+            for member in tar:
+                if member.isfile():
+                    tar.extractfile(member).read()
+                    n += 1
+    return n
+
+
+class Pairs(IterableDataset):
+    """Window pairs with targets drawn on the fly from a ShardStream (None = skipped)."""
+
+    def __init__(self, stream: ShardStream, history: int) -> None:
+        self.stream, self.history = stream, history
+
+    def __iter__(self):  # noqa: ANN204 - a generator of WindowPair
+        rng = np.random.default_rng()
+        for scenario in self.stream:
+            pair = sample_pair(scenario, self.history, rng)
+            if pair is not None:
+                yield pair
+
+
+def keep(batch: list) -> list:
+    return batch
+
+
+def rate(fn, repeats: int = 3) -> tuple[float, int]:  # noqa: ANN001 - a callable returning a count
+    best, count = float("inf"), 0
+    for _ in range(repeats):
+        start = time.perf_counter()
+        count = fn()
+        best = min(best, time.perf_counter() - start)
+    return count / best, count
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--scenarios", type=int, default=400)
+    parser.add_argument("--distinct", type=int, default=40)
+    parser.add_argument("--shard-size", type=int, default=50)
+    parser.add_argument("--history", type=int, default=50)
+    parser.add_argument("--batch-size", type=int, default=16)
+    args = parser.parse_args()
+    with tempfile.TemporaryDirectory() as tmp:
+        folder = make_shards(Path(tmp), args.scenarios, args.distinct, args.shard_size)
+        mb = sum(p.stat().st_size for p in folder.glob("*.tar")) / 2**20
+        print(f"{args.scenarios} scenarios, {mb:.1f} MiB in {args.scenarios // args.shard_size} shards")
+        raw, _ = rate(lambda: raw_read(folder))
+        print(f"raw tarfile member read      {raw:9.0f} members/s (the limit)")
+        stream = ShardStream([str(folder)], batch_size=args.batch_size)
+        decoded, _ = rate(lambda: sum(1 for _ in stream))
+        print(f"ShardStream decode           {decoded:9.0f} scenarios/s  ({decoded / raw:.2f}x raw)")
+        if sample_pair is None:
+            print("train/views.py has no sample_pair: pair figures skipped")
+            return
+        one = None
+        for workers in (0, 1, 2):
+            loader = DataLoader(Pairs(stream, args.history), batch_size=args.batch_size, num_workers=workers,
+                                collate_fn=keep)
+            pairs, _ = rate(lambda loader=loader: sum(len(b) for b in loader))
+            one = pairs if workers == 1 else one
+            extra = f", {pairs / one:.2f}x 1 worker" if workers == 2 else ""
+            print(f"pairs with targets, {workers} workers {pairs:9.0f} pairs/s      ({pairs / raw:.2f}x raw{extra})")
+
+
+if __name__ == "__main__":
+    main()

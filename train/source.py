@@ -1,0 +1,152 @@
+"""Resolve a shard-set entry point (folder, manifest, folder above manifests, or URL) into checked shard sets.
+
+The manifest is the only thing read up front: it carries every shard's count, size and sha256, which is all the
+stream needs to plan an epoch. Shard bytes and member indexes are read later, only by whoever needs them.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import tarfile
+from dataclasses import dataclass
+from pathlib import Path
+
+from smartpretrain.schema.manifest import (
+    MANIFEST_FORMAT,
+    MANIFEST_NAME,
+    MEMBER_SUFFIX,
+    ManifestError,
+    find_manifests,
+    load_manifest,
+)
+from smartpretrain.schema.scenario import SCHEMA_VERSION
+from smartpretrain.schema.shards import ShardError, read_shard_bytes
+from smartpretrain.schema.versioning import check_compatible
+
+from .remote import FSSPEC_SCHEMES, RemoteError, _filesystem, fetch, is_url, join_url, parent_url
+
+Member = tuple[str, int, int]  # (key, data offset in the tar, size)
+
+
+def check_manifest(manifest: object, where: str) -> dict:
+    """The checks of `load_manifest`, for manifest bytes that did not come from a local file."""
+    if not isinstance(manifest, dict) or manifest.get("format") != MANIFEST_FORMAT:
+        raise ManifestError(f"{where}: not a {MANIFEST_FORMAT} manifest")
+    check_compatible(str(manifest.get("schema_version")), SCHEMA_VERSION)
+    for key in ("shards", "counts", "codec", "dataset", "split"):
+        if key not in manifest:
+            raise ManifestError(f"{where}: manifest lacks {key!r}")
+    return manifest
+
+
+def verify_bytes(where: str, data: bytes, entry: dict) -> None:
+    """Same checks and messages as `read_shard_bytes`, for bytes fetched over the network."""
+    if len(data) != entry["bytes"]:
+        raise ShardError(f"{where}: {len(data)} bytes, manifest says {entry['bytes']} (truncated or replaced?)")
+    digest = hashlib.sha256(data).hexdigest()
+    if digest != entry["sha256"]:
+        raise ShardError(f"{where}: sha256 {digest} does not match the manifest's {entry['sha256']}")
+
+
+def tar_members(where: str, data: bytes) -> list[Member]:
+    """The member index computed from the tar itself, for shard sets without per-shard records."""
+    try:
+        with tarfile.open(fileobj=io.BytesIO(data), mode="r:") as tar:
+            return [(m.name[: -len(MEMBER_SUFFIX)], m.offset_data, m.size) for m in tar
+                    if m.isfile() and m.name.endswith(MEMBER_SUFFIX)]
+    except tarfile.TarError as exc:
+        raise ShardError(f"{where}: not a readable tar ({exc})") from exc
+
+
+@dataclass(frozen=True)
+class ShardSet:
+    """One manifest: where its files are (a local folder or a folder URL) and its shard entries."""
+
+    root: str  # local folder path or folder URL ending in "/"
+    manifest: dict
+
+    @property
+    def name(self) -> str:
+        return f"{self.manifest['dataset']}/{self.manifest['split']}@{self.root}"
+
+    @property
+    def counts(self) -> list[int]:
+        return [int(e["count"]) for e in self.manifest["shards"]]
+
+    def location(self, shard: int) -> str:
+        rel = self.manifest["shards"][shard]["path"]
+        return join_url(self.root, rel) if is_url(self.root) else str(Path(self.root) / rel)
+
+    def _read(self, relative: str) -> bytes:
+        if is_url(self.root):
+            return fetch(join_url(self.root, relative))
+        return (Path(self.root) / relative).read_bytes()
+
+    def read_shard(self, shard: int, verify: bool = True) -> bytes:
+        """The whole shard, sha256-checked against the manifest when `verify`."""
+        entry = self.manifest["shards"][shard]
+        where = self.location(shard)
+        if not is_url(self.root):
+            return read_shard_bytes(Path(where), entry, verify)
+        try:
+            data = fetch(where)
+        except RemoteError as exc:
+            raise ShardError(f"{where}: {exc}") from exc
+        if verify:
+            verify_bytes(where, data, entry)
+        return data
+
+    def members(self, shard: int, data: bytes) -> list[Member]:
+        """The member index from the per-shard record (or, without one, from the tar), checked against the count."""
+        entry = self.manifest["shards"][shard]
+        where = self.location(shard)
+        members: list[Member] | None = None
+        if entry.get("index"):
+            try:
+                record = json.loads(self._read(entry["index"]))
+                members = [(n[: -len(MEMBER_SUFFIX)] if n.endswith(MEMBER_SUFFIX) else n, int(o), int(s))
+                           for n, o, s in record["members"]]
+            except (OSError, ValueError, KeyError, TypeError):
+                members = None  # no usable record: fall back to the tar's own headers
+        if members is None or any(o + s > len(data) for _, o, s in members):
+            members = tar_members(where, data)
+        if len(members) != entry["count"]:
+            raise ShardError(f"{where}: {len(members)} samples, manifest says {entry['count']}")
+        return members
+
+
+class ShardSource:
+    """Turn one entry point into its shard sets: a local shard-set folder, a manifest path, a folder above
+    manifests, `http(s)://.../manifest.json`, a folder URL ending in `/`, or `s3://` / `gs://` (fsspec)."""
+
+    @staticmethod
+    def resolve(spec: str | Path) -> list[ShardSet]:
+        spec = str(spec)
+        if not is_url(spec):
+            return [ShardSet(str(p.parent), load_manifest(p)) for p in find_manifests(Path(spec))]
+        if spec.endswith(".json"):
+            urls = [spec]
+        elif spec.startswith(tuple(FSSPEC_SCHEMES)):
+            fs = _filesystem(spec)
+            base = spec.rstrip("/")
+            scheme = spec.split("://", 1)[0] + "://"
+            urls = [base + "/" + MANIFEST_NAME] if fs.exists(base + "/" + MANIFEST_NAME) else sorted(
+                p if "://" in p else scheme + p for p in fs.glob(base + "/**/" + MANIFEST_NAME))
+            if not urls:
+                raise ManifestError(f"no {MANIFEST_NAME} at or under {spec}")
+        else:  # an HTTP folder cannot be listed: it must hold the manifest itself
+            urls = [join_url(spec, MANIFEST_NAME)]
+        sets = []
+        for url in urls:
+            try:
+                raw = fetch(url)
+            except RemoteError as exc:
+                raise ManifestError(f"{url}: no manifest ({exc})") from exc
+            try:
+                manifest = json.loads(raw)
+            except ValueError as exc:
+                raise ManifestError(f"{url}: not JSON ({exc})") from exc
+            sets.append(ShardSet(parent_url(url), check_manifest(manifest, url)))
+        return sets

@@ -1,0 +1,219 @@
+"""Window pairs for SmartPretrain's temporal sampling (paper §3.2.1): two non-overlapping windows of one scenario.
+
+A backbone is built for downstream samples with `history` observed steps ending at a "current" step. Pre-training
+feeds it windows cut from anywhere in a scenario instead, so each window is re-based into a `Scenario` that looks
+exactly like a downstream sample's history: steps 0..H-1, `current_step = H-1`, nothing after it.
+
+Decision — a window has history only: `num_native_steps = horizon = H`. A downstream sample also carries its future
+(the prediction label), but a backbone's encoder reads only steps <= current_step; in pre-training the label of the
+anchor window is the reconstruction target, built here from the other window and handed over separately. Padding a
+window to the scenario's horizon would only add all-invalid steps that a careless reader could mistake for data.
+
+Leak rule: a window keeps exactly the agents observed at least once inside it. An agent that appears only later
+(or only earlier) would reveal, through its mere row, track id and category, that it exists outside the window.
+Downstream samples are compared under the same rule (an agent is present iff observed in the history).
+
+Pairing is by track id, never by row: the two windows keep different agent sets, and a backbone may drop more.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..schema import Scenario
+
+# Per-agent, per-step arrays ([A, T, ...]); cut in time and filtered by row.
+_AGENT_STEP_FIELDS = ("position", "heading", "velocity", "size", "valid")
+# Per-agent arrays ([A]); filtered by row.
+_AGENT_FIELDS = ("agent_type", "category", "is_ego", "is_focal", "is_interest", "difficulty")
+
+
+def num_pairs(num_steps: int, history: int, *, ordered: bool = True) -> int:
+    """How many (t, t') pairs `draw_window_starts` chooses from: K(K+1)/2 ordered ones with K = N - 2H + 1."""
+    k = num_steps - 2 * history + 1
+    if history < 1 or k < 1:
+        return 0
+    return k * (k + 1) // 2 * (1 if ordered else 2)
+
+
+def draw_window_starts(
+    num_steps: int, history: int, rng: np.random.Generator, *, ordered: bool = True
+) -> tuple[int, int] | None:
+    """Draw window starts (t, t'), windows [t, t+H) and [t', t'+H) inside [0, N) and disjoint.
+
+    Distribution: uniform over all valid pairs. With K = N - 2H + 1, the ordered pairs are t ∈ [0, K-1],
+    t' ∈ [t+H, N-H], K(K+1)/2 of them, each drawn with probability 2 / (K(K+1)). They biject with 2-subsets {x < y}
+    of {0..K} by t = x, t' = y - 1 + H, so two distinct uniform integers give an exact draw in O(1).
+    Consequence: the gap g = t' - t ∈ [H, N-H] is not uniform; P(g) ∝ N - H - g + 1 (short gaps are more frequent,
+    as there are more positions for them), and t is likewise skewed towards 0.
+
+    `ordered=True` (default) always returns t < t': window t' lies later, so reconstructing it from window t is
+    predictive, as in the paper (its ablation: predictive targets beat historical ones). `ordered=False` swaps the
+    pair with probability 1/2, i.e. uniform over all K(K+1) pairs of both orders.
+
+    Returns None when the two windows do not fit (2H > N).
+    """
+    if history < 1:
+        raise ValueError(f"history must be >= 1, got {history}")
+    k = num_steps - 2 * history + 1
+    if k < 1:
+        return None
+    x = int(rng.integers(k + 1))
+    y = int(rng.integers(k))
+    if y >= x:
+        y += 1  # (x, y) uniform over ordered pairs of distinct values in {0..k}
+    if x > y:
+        x, y = y, x
+    t, t_prime = x, y - 1 + history
+    if not ordered and rng.random() < 0.5:
+        t, t_prime = t_prime, t
+    return t, t_prime
+
+
+def _window_rows(scenario: Scenario, start: int, history: int) -> np.ndarray:
+    """Rows (source indices) of the agents observed at least once in [start, start+H)."""
+    return np.flatnonzero(scenario.valid[:, start:start + history].any(axis=1))
+
+
+def window(scenario: Scenario, start: int, history: int) -> Scenario:
+    """Cut steps [start, start+H) of `scenario` into a new Scenario that looks like a downstream sample's history.
+
+    Steps become 0..H-1, `current_step = H-1`, `num_native_steps = horizon = H`; only agents observed in the
+    window are kept (module docstring), in source row order. Coordinates stay in the scenario's frame (same
+    `origin`), so window positions equal the scenario's positions at start..start+H-1. The map is shared, not
+    copied (read-only by convention: backbones must not mutate their input). `start_timestamp_ns` moves to the
+    window's first step (when the source had one); `source_attributes` records `window_start`/`window_history`.
+    """
+    if history < 1 or start < 0 or start + history > scenario.num_native_steps:
+        raise ValueError(f"window [{start}, {start + history}) is not inside the scenario's "
+                         f"{scenario.num_native_steps} native steps")
+    return _cut(scenario, start, history, _window_rows(scenario, start, history))
+
+
+def _cut(scenario: Scenario, start: int, history: int, rows: np.ndarray) -> Scenario:
+    steps = slice(start, start + history)
+    timestamp = scenario.start_timestamp_ns
+    if timestamp:
+        timestamp += int(round(start * scenario.dt * 1e9))
+    # A shallow copy of the fields, then the changed ones: `dataclasses.replace` (re-running __init__ over ~50
+    # fields) was a quarter of a pair's cost, and __post_init__ has nothing to do here (signal_state is given).
+    out = object.__new__(Scenario)
+    fields = out.__dict__
+    fields.update(scenario.__dict__)
+    for name in _AGENT_STEP_FIELDS:
+        fields[name] = fields[name][:, steps][rows]
+    for name in _AGENT_FIELDS:
+        fields[name] = fields[name][rows]
+    fields.update(
+        track_id=[scenario.track_id[i] for i in rows],
+        signal_state=scenario.signal_state[steps],
+        num_native_steps=history,
+        current_step=history - 1,
+        horizon=history,
+        start_timestamp_ns=timestamp,
+        field_sources=dict(scenario.field_sources),
+        converter=dict(scenario.converter),
+        source_attributes={**scenario.source_attributes, "window_start": str(start),
+                           "window_history": str(history)},
+    )
+    return out
+
+
+@dataclass(eq=False)
+class WindowPair:
+    """Two disjoint windows of one scenario and what the SSL losses need from them.
+
+    `anchor` (window t) is the online branch's input and the reconstruction input; `target` (window t') gives the
+    momentum branch's positive and the reconstruction target. `train_track_ids[i]` is a training agent (valid on
+    all H steps of both windows); its rows are `anchor_index[i]` in `anchor` and `target_index[i]` in `target`.
+    All other agents stay in their windows as context. `recon_target[i]` [H, 2] is agent i's xy over window t'
+    in its own frame at the anchor's last step (origin at its position there, x along its heading there).
+    `gap = t' - t` steps (negative when unordered and t' < t) is a decoder input: without it the target is
+    ambiguous whenever the gap varies.
+    """
+
+    anchor: Scenario
+    target: Scenario
+    start: int
+    target_start: int
+    history: int
+    train_track_ids: list[str]
+    anchor_index: np.ndarray  # int64 [N]
+    target_index: np.ndarray  # int64 [N]
+    recon_target: np.ndarray  # float32 [N, H, 2]
+
+    @property
+    def gap(self) -> int:
+        return self.target_start - self.start
+
+    @property
+    def num_train_agents(self) -> int:
+        return len(self.train_track_ids)
+
+
+def agent_frame_targets(position: np.ndarray, heading: np.ndarray, target_xy: np.ndarray) -> np.ndarray:
+    """Express `target_xy` [N, H, 2] in each agent's frame at (`position` [N, 2], `heading` [N]) → float32.
+
+    Translate by the position, then rotate by -heading: x' = cos·dx + sin·dy, y' = -sin·dx + cos·dy.
+    Computed in float64 so float32 rounding happens once.
+    """
+    d = target_xy.astype(np.float64) - position.astype(np.float64)[:, None, :]
+    cos = np.cos(heading.astype(np.float64))[:, None]
+    sin = np.sin(heading.astype(np.float64))[:, None]
+    out = np.empty(d.shape, dtype=np.float32)
+    out[..., 0] = cos * d[..., 0] + sin * d[..., 1]
+    out[..., 1] = -sin * d[..., 0] + cos * d[..., 1]
+    return out
+
+
+def sample_pair(
+    scenario: Scenario, history: int, rng: np.random.Generator, *, ordered: bool = True
+) -> WindowPair | None:
+    """Draw (t, t') with `draw_window_starts` over the scenario's native steps and build the `WindowPair`.
+
+    Returns None — for the caller to skip and count — when the scenario cannot hold two windows of H steps
+    (e.g. an AV2 test scenario, N = 50, with H = 50) or when no agent is valid on all steps of both windows (no
+    positive pair, nothing to reconstruct). One draw only: redrawing until some agent fits would bias (t, t').
+    """
+    starts = draw_window_starts(scenario.num_native_steps, history, rng, ordered=ordered)
+    if starts is None:
+        return None
+    return pair_at(scenario, starts[0], starts[1], history)
+
+
+def pair_at(scenario: Scenario, start: int, target_start: int, history: int) -> WindowPair | None:
+    """The `WindowPair` for given window starts (deterministic; `sample_pair` draws the starts)."""
+    if abs(target_start - start) < history:
+        raise ValueError(f"windows at {start} and {target_start} of {history} steps overlap")
+    valid = scenario.valid
+    in_anchor = valid[:, start:start + history]
+    in_target = valid[:, target_start:target_start + history]
+    train_rows = np.flatnonzero(in_anchor.all(axis=1) & in_target.all(axis=1))
+    if train_rows.size == 0:
+        return None
+    anchor = _cut(scenario, start, history, np.flatnonzero(in_anchor.any(axis=1)))
+    target = _cut(scenario, target_start, history, np.flatnonzero(in_target.any(axis=1)))
+    train_ids = [scenario.track_id[i] for i in train_rows]
+    anchor_row = {tid: i for i, tid in enumerate(anchor.track_id)}
+    target_row = {tid: i for i, tid in enumerate(target.track_id)}
+    anchor_index = np.fromiter((anchor_row[tid] for tid in train_ids), dtype=np.int64, count=len(train_ids))
+    target_index = np.fromiter((target_row[tid] for tid in train_ids), dtype=np.int64, count=len(train_ids))
+    last = history - 1
+    recon = agent_frame_targets(
+        anchor.position[anchor_index, last, :2],
+        anchor.heading[anchor_index, last],
+        target.position[target_index, :, :2],
+    )
+    return WindowPair(
+        anchor=anchor,
+        target=target,
+        start=start,
+        target_start=target_start,
+        history=history,
+        train_track_ids=train_ids,
+        anchor_index=anchor_index,
+        target_index=target_index,
+        recon_target=recon,
+    )
