@@ -1,5 +1,5 @@
 """Streaming throughput: ShardStream vs a raw sequential tarfile read of the same members (the limit), and window
-pairs/s with targets through DataLoader with 0/1/2 workers (if train/views.py provides `sample_pair`).
+pairs/s with targets (collated in the workers) through DataLoader with 0/1/2 workers.
 
 Usage: .venv/bin/python bench/stream.py [--scenarios 400] [--history 50]
 Targets (issue 4): pairs/s in one process >= 0.25x the raw member read; 2 workers >= 1.6x one.
@@ -24,13 +24,10 @@ from smartpretrain.convert.config import ConvertConfig
 from smartpretrain.convert.writer import convert_split
 from smartpretrain.schema.codec import encode
 from smartpretrain.schema.shards import iter_scenarios
+from smartpretrain.train.collate import collate_pairs
 from smartpretrain.train.stream import ShardStream
+from smartpretrain.train.views import sample_pair
 from torch.utils.data import DataLoader, IterableDataset
-
-try:
-    from smartpretrain.train.views import sample_pair
-except ImportError:  # the views module is written separately
-    sample_pair = None
 
 
 def make_shards(root: Path, scenarios: int, distinct: int, shard_size: int) -> Path:
@@ -87,10 +84,6 @@ class Pairs(IterableDataset):
                 yield pair
 
 
-def keep(batch: list) -> list:
-    return batch
-
-
 def rate(fn, repeats: int = 3) -> tuple[float, int]:  # noqa: ANN001 - a callable returning a count
     best, count = float("inf"), 0
     for _ in range(repeats):
@@ -117,14 +110,12 @@ def main() -> None:
         stream = ShardStream([str(folder)], batch_size=args.batch_size)
         decoded, _ = rate(lambda: sum(1 for _ in stream))
         print(f"ShardStream decode           {decoded:9.0f} scenarios/s  ({decoded / raw:.2f}x raw)")
-        if sample_pair is None:
-            print("train/views.py has no sample_pair: pair figures skipped")
-            return
         one = None
         for workers in (0, 1, 2):
+            # Collate in the workers, as a trainer does: tensors cross the process boundary, not Python objects.
             loader = DataLoader(Pairs(stream, args.history), batch_size=args.batch_size, num_workers=workers,
-                                collate_fn=keep)
-            pairs, _ = rate(lambda loader=loader: sum(len(b) for b in loader))
+                                collate_fn=collate_pairs)
+            pairs, _ = rate(lambda loader=loader: sum(len(b["scenario_id"]) for b in loader))
             one = pairs if workers == 1 else one
             extra = f", {pairs / one:.2f}x 1 worker" if workers == 2 else ""
             print(f"pairs with targets, {workers} workers {pairs:9.0f} pairs/s      ({pairs / raw:.2f}x raw{extra})")

@@ -18,6 +18,9 @@ from .versioning import check_compatible
 FORMAT_NAME = "smartpretrain.scenario"
 DEFAULT_CODEC = "blosc2-zstd"
 CODECS = ("blosc2-zstd", "zstd", "none")
+# Arrays smaller than this are stored uncompressed (their entry says "codec": "none"): measured, a blosc2 call
+# costs ~8 us whatever the size, which for the ~20 tiny per-agent and per-polyline arrays was half of decoding.
+RAW_BELOW_BYTES = 512
 
 
 class DecodeError(ValueError):
@@ -58,11 +61,13 @@ def encode(scenario: Scenario, codec: str = DEFAULT_CODEC) -> bytes:
     arrays: dict[str, Any] = {}
     for name, (dtype, _shape) in ARRAY_FIELDS.items():
         value = np.ascontiguousarray(getattr(scenario, name), dtype=np.dtype(dtype).newbyteorder("<"))
-        arrays[name] = {
-            "dtype": value.dtype.str,
-            "shape": list(value.shape),
-            "data": _compress(value.tobytes(), codec, value.dtype.itemsize),
-        }
+        entry = {"dtype": value.dtype.str, "shape": list(value.shape)}
+        if value.nbytes < RAW_BELOW_BYTES and codec != "none":
+            entry["codec"] = "none"  # tiny arrays: a decompress call costs more than the bytes it saves
+            entry["data"] = value.tobytes()
+        else:
+            entry["data"] = _compress(value.tobytes(), codec, value.dtype.itemsize)
+        arrays[name] = entry
     envelope = {
         "format": FORMAT_NAME,
         "schema_version": scenario.schema_version,
@@ -95,7 +100,7 @@ def decode(data: bytes) -> Scenario:
         if entry is None:  # a field added in a later minor version that this record predates
             continue
         try:
-            raw = _decompress(entry["data"], codec)
+            raw = _decompress(entry["data"], entry.get("codec", codec))
             kwargs[name] = np.frombuffer(raw, dtype=np.dtype(entry["dtype"])).reshape(entry["shape"]).astype(
                 dtype, copy=False)
         except DecodeError:
