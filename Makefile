@@ -46,6 +46,7 @@ bench:
 	$(BIN)/python bench/convert_av1.py
 	$(BIN)/python bench/convert_waymo.py
 	$(BIN)/python bench/codec.py
+	$(BIN)/python bench/stream.py --scenarios 2000 --shard-size 100
 
 clean-demo:
 	rm -rf $(DEMO)
