@@ -8,8 +8,8 @@ parsed once before timing (a worker parses each city once; its cost is printed a
   for each: read_scenario + encode per sequence vs the bare read; convert_split with 1 and 2 workers (generated
   set); shard bytes vs raw CSV bytes (`--tracks complete` and `all`).
 
-convert_split's process pool forks by default, and polars' thread pool does not survive a fork of a process that
-already used it (the child hangs), so this script switches multiprocessing to forkserver before anything runs.
+This script reads CSVs with polars for the baseline, and a process that used polars must not fork workers, so
+the convert_split runs happen in a fresh child process each, as `sp-convert` runs them (timed inside the child).
 
     .venv/bin/python bench/convert_av1.py --n 200 --json /tmp/convert_av1.json
 """
@@ -17,8 +17,10 @@ already used it (the child hangs), so this script switches multiprocessing to fo
 from __future__ import annotations
 
 import argparse
-import multiprocessing
+import dataclasses
+import json
 import shutil
+import subprocess
 import sys
 import tempfile
 import time
@@ -56,16 +58,31 @@ def conversion(items: list[str], config) -> tuple[float, float]:  # noqa: ANN001
     return t_read, t_encode
 
 
-def full_convert(items: list[str], out_dir: Path, config, workers: int) -> tuple[float, dict]:  # noqa: ANN001
-    from smartpretrain.convert.argoverse1.city_map import _CACHE
-    from smartpretrain.convert.writer import convert_split
+_CHILD = """
+import json, sys, time
+from pathlib import Path
+from smartpretrain.convert.config import ConvertConfig
+from smartpretrain.convert.writer import convert_split
+items, out_dir, config, workers = json.load(open(sys.argv[1]))
+t0 = time.perf_counter()
+result = convert_split(items, Path(out_dir), "train", ConvertConfig(**config), workers=workers, progress=False)
+print(json.dumps({"seconds": time.perf_counter() - t0, "manifest": result.manifest}))
+"""
 
-    _CACHE.clear()  # every run parses the maps, as every fresh worker does (workers=1 runs in this process)
+
+def full_convert(items: list[str], out_dir: Path, config, workers: int) -> tuple[float, dict]:  # noqa: ANN001
+    """convert_split timed in a fresh process, as `sp-convert` runs it: the parent never loads polars, so workers
+    fork and inherit the city maps the parent parsed once (workers=1 parses them in-process, also once)."""
     if out_dir.exists():
         shutil.rmtree(out_dir)
-    t0 = time.perf_counter()
-    result = convert_split(items, out_dir, SPLIT, config, workers=workers, progress=False)
-    return time.perf_counter() - t0, result.manifest
+    spec = out_dir.with_suffix(".json")
+    options = {k: v for k, v in dataclasses.asdict(config).items()}
+    spec.write_text(json.dumps([items, str(out_dir), options, workers]))
+    done = subprocess.run([sys.executable, "-c", _CHILD, str(spec)], capture_output=True, text=True)
+    if done.returncode:
+        raise RuntimeError(f"convert_split child failed:\n{done.stderr[-3000:]}")
+    report = json.loads(done.stdout.strip().splitlines()[-1])
+    return report["seconds"], report["manifest"]
 
 
 def make_config(map_dir: Path, tracks: str, shard_size: int):  # noqa: ANN201
@@ -111,7 +128,6 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--shard-size", type=int, default=16)
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args(argv)
-    multiprocessing.set_start_method("forkserver", force=True)
 
     from smartpretrain.convert.argoverse1.write import write_lattice_maps, write_sample
 
@@ -158,9 +174,14 @@ def main(argv: list[str] | None = None) -> int:
     print(table(["set", "N", "csv read ms", "read_scenario ms", "encode ms", "conversion ms", "vs csv read",
                  "map parse s (once)"], rows, "Per sequence (median of repeats)"))
     print()
-    print(table(["convert_split", "sequences/s (wall)", "vs 1 worker"],
-                [[f"workers={w}", f"{throughput[w]:.1f}", f"{throughput[w] / throughput[1]:.2f}x"] for w in (1, 2)],
-                f"Throughput, generated set (every run parses the city maps: {parse_s:.2f} s per process)"))
+    # The maps are parsed once per run (in the parent, inherited by forked workers): a serial cost that a full
+    # split (205k sequences) spreads thin. Also show the rate without it.
+    steady = {w: len(items) / max(len(items) / throughput[w] - parse_s, 1e-9) for w in (1, 2)}
+    print(table(["convert_split", "sequences/s (wall)", "vs 1 worker", "without the map parse", "vs 1 worker"],
+                [[f"workers={w}", f"{throughput[w]:.1f}", f"{throughput[w] / throughput[1]:.2f}x",
+                  f"{steady[w]:.1f}", f"{steady[w] / steady[1]:.2f}x"] for w in (1, 2)],
+                f"Throughput, generated set (each run parses the city maps once: {parse_s:.2f} s)"))
+    figures["steady_workers2_vs_workers1"] = steady[2] / steady[1]
     shard = {k: sum(s["bytes"] for s in m["shards"]) for k, m in (("complete", manifests[1]), ("all", manifest_all))}
     print()
     print(table(["bytes", "MiB", "vs raw CSV"], [

@@ -23,6 +23,8 @@ class NativeFormat:
     name: str
     discover: Callable[..., dict[str, list[str | Path]]]
     read: Reader
+    # Work done once in the parent before workers start (AV1: parse the city maps, inherited through fork).
+    prepare: Callable[[ConvertConfig], None] | None = None
 
 
 def get_format(name: str) -> NativeFormat:
@@ -32,7 +34,9 @@ def get_format(name: str) -> NativeFormat:
         from .argoverse2.read import read_scenario
     elif name == "argoverse1":
         from .argoverse1.discover import discover
-        from .argoverse1.read import read_scenario
+        from .argoverse1.read import prepare, read_scenario
+
+        return NativeFormat(name, discover, read_scenario, prepare)
     elif name == "waymo":
         from .waymo.discover import discover
         from .waymo.read import read_scenario

@@ -220,6 +220,9 @@ def _run(tasks: list[ShardTask], workers: int) -> Iterator[dict]:
     if workers <= 1 or len(tasks) <= 1:
         yield from map(convert_shard, tasks)
         return
+    prepare = get_format(tasks[0].config.dataset).prepare
+    if prepare is not None:
+        prepare(tasks[0].config)
     context = _worker_context(tasks[0].config.dataset)
     with ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool:
         yield from pool.map(convert_shard, tasks, chunksize=1)

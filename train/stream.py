@@ -158,7 +158,9 @@ class ShardStream(IterableDataset):
         self.skipped = 0
         self.total = sum(c for g in self.groups for _, c in g)
         positive = [c for g in self.groups for _, c in g if c > 0]
-        self._min_count = min(positive) if positive else 1
+        # Cache sizing only (a shard evicted too early is read again, never lost): the median shard size, not the
+        # smallest, so one short last shard cannot make every worker hold dozens of ~40 MB shards.
+        self._typical_count = int(np.median(positive)) if positive else 1
 
     # -- distributed layout -------------------------------------------------------------------------------
     @property
@@ -217,7 +219,7 @@ class ShardStream(IterableDataset):
         info = get_worker_info()
         worker, num_workers = (info.id, info.num_workers) if info is not None else (0, 1)
         shard_ids, member_ids = self.positions(worker, num_workers)
-        keep = math.ceil((self.shuffle_buffer + num_workers * self.batch_size) / self._min_count) + 2
+        keep = math.ceil((self.shuffle_buffer + num_workers * self.batch_size) / self._typical_count) + 2
         cache: OrderedDict[int, tuple[bytes, list[Member]] | None] = OrderedDict()
         self._taken = 0
         for shard_id, member in zip(shard_ids.tolist(), member_ids.tolist()):

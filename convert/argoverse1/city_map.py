@@ -371,3 +371,14 @@ def load_city_map(map_dir: Path, city: str) -> CityMap | None:
     if isinstance(cached, MapFormatError):
         raise cached
     return cached
+
+
+def preload_city_maps(map_dir: Path) -> None:
+    """Fill the per-process cache with every city map in `map_dir` (errors are cached too and raised per scenario)."""
+    for path in sorted(Path(map_dir).glob(MAP_GLOB)):
+        city = path.name.split("_")[2]  # pruned_argoverse_<CITY>_<id>_vector_map.xml
+        try:
+            load_city_map(map_dir, city)
+        except MapFormatError:
+            pass
+

@@ -26,7 +26,6 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-import polars as pl
 
 from ...schema import SCHEMA_VERSION, AgentType, EdgeType, FieldSource, PolylineType, Scenario, TrackCategory
 from ..config import ConvertConfig
@@ -34,7 +33,7 @@ from ..errors import SkipScenario
 from ..gc_pause import gc_paused
 from ..map_builder import MapBuilder
 from ..tracks import TrackStats, select_tracks
-from .city_map import CityMap, MapFormatError, load_city_map
+from .city_map import CityMap, MapFormatError, load_city_map, preload_city_maps
 
 DATASET = "argoverse1"
 SOURCE_VERSION = "argoverse-forecasting-v1.1"
@@ -44,49 +43,7 @@ OBSERVED_STEPS = 20
 DT_RANGE = (0.6 * NATIVE_DT_S, 5.0 * NATIVE_DT_S)  # accepted median sweep interval, seconds (see module doc)
 HEADING_MIN_SPEED = 0.5  # m/s; below it a finite-difference heading is noise
 DEFAULT_MAP_RADIUS_M = 100.0
-COLUMNS = ("TIMESTAMP", "TRACK_ID", "OBJECT_TYPE", "X", "Y", "CITY_NAME")
-NUMERIC = ("TIMESTAMP", "X", "Y")
-_SCHEMA = {"TIMESTAMP": pl.Float64, "TRACK_ID": pl.String, "OBJECT_TYPE": pl.String, "X": pl.Float64,
-           "Y": pl.Float64, "CITY_NAME": pl.String}
 _ROLES = ("AV", "AGENT", "OTHERS")
-
-
-def _first_non_numeric(path: Path) -> str:
-    """Re-read as text and name the first value of a numeric column that is not a number."""
-    frame = pl.read_csv(path, infer_schema=False)
-    for name in NUMERIC:
-        if name not in frame.columns:
-            continue
-        text = frame[name]
-        bad = text.cast(pl.Float64, strict=False).is_null() & text.is_not_null()
-        if bad.any():
-            row = int(bad.arg_max())
-            return f"{path}: {name}={text[row]!r} on data row {row + 1}"
-    return f"{path}: a numeric column has an unparseable value"
-
-
-def _read_csv(path: Path) -> pl.DataFrame:
-    if not path.is_file():
-        raise SkipScenario("missing csv", str(path))
-    try:
-        frame = pl.read_csv(path, schema_overrides=_SCHEMA)
-    except pl.exceptions.NoDataError as exc:
-        raise SkipScenario("empty scenario", f"{path}: {exc}") from exc
-    except pl.exceptions.PolarsError as exc:
-        try:  # a well-formed table whose numbers do not parse, or a broken file?
-            detail = _first_non_numeric(path)
-        except pl.exceptions.PolarsError:
-            raise SkipScenario("corrupt csv", f"{path}: {type(exc).__name__}: {str(exc).splitlines()[0]}") from exc
-        raise SkipScenario("non-numeric values", detail) from exc
-    missing = [c for c in COLUMNS if c not in frame.columns]
-    if missing:
-        raise SkipScenario("csv missing columns", f"{path}: {', '.join(missing)}")
-    wrong = [c for c in NUMERIC if frame.schema[c] != pl.Float64]
-    if wrong:  # schema_overrides are not applied to a header-only file, say
-        raise SkipScenario("non-numeric values", f"{path}: columns {', '.join(wrong)} are not numbers")
-    if frame.height == 0:
-        raise SkipScenario("empty scenario", f"{path} has no rows")
-    return frame
 
 
 def derive_motion(xy: np.ndarray, valid: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -168,7 +125,9 @@ def read_scenario(item: str | Path, split: str, config: ConvertConfig) -> tuple[
 
 
 def _read_scenario(path: Path, split: str, config: ConvertConfig) -> tuple[Scenario, TrackStats]:
-    frame = _read_csv(path)
+    from .csv_table import read_csv_table  # imports polars: only in the processes that read CSVs
+
+    frame = read_csv_table(path)
     ts = frame["TIMESTAMP"].to_numpy()
     x = frame["X"].to_numpy()
     y = frame["Y"].to_numpy()
@@ -294,3 +253,9 @@ def _read_scenario(path: Path, split: str, config: ConvertConfig) -> tuple[Scena
         **map_arrays,
     )
     return scenario, stats
+
+
+def prepare(config: ConvertConfig) -> None:
+    """Parse every city map once in the parent before workers fork, so they inherit it instead of each re-parsing."""
+    if config.map_dir:
+        preload_city_maps(Path(config.map_dir))
