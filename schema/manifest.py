@@ -44,10 +44,15 @@ def load_manifest(path: Path) -> dict:
         raise ManifestError(f"{path}: no such manifest") from exc
     except ValueError as exc:
         raise ManifestError(f"{path}: not JSON ({exc})") from exc
+    return check_manifest(manifest, str(path))
+
+
+def check_manifest(manifest: object, where: str) -> dict:
+    """Format name, schema major version and required keys; `where` names the file or URL in errors."""
     if not isinstance(manifest, dict) or manifest.get("format") != MANIFEST_FORMAT:
-        raise ManifestError(f"{path}: not a {MANIFEST_FORMAT} manifest")
+        raise ManifestError(f"{where}: not a {MANIFEST_FORMAT} manifest")
     check_compatible(str(manifest.get("schema_version")), SCHEMA_VERSION)
     for key in ("shards", "counts", "codec", "dataset", "split"):
         if key not in manifest:
-            raise ManifestError(f"{path}: manifest lacks {key!r}")
+            raise ManifestError(f"{where}: manifest lacks {key!r}")
     return manifest

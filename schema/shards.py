@@ -31,12 +31,17 @@ def read_shard_bytes(path: Path, entry: dict, verify: bool = True) -> bytes:
     except FileNotFoundError as exc:
         raise ShardError(f"{path}: listed in the manifest but missing") from exc
     if verify:
-        if len(data) != entry["bytes"]:
-            raise ShardError(f"{path}: {len(data)} bytes, manifest says {entry['bytes']} (truncated or replaced?)")
-        digest = hashlib.sha256(data).hexdigest()
-        if digest != entry["sha256"]:
-            raise ShardError(f"{path}: sha256 {digest} does not match the manifest's {entry['sha256']}")
+        verify_shard_bytes(str(path), data, entry)
     return data
+
+
+def verify_shard_bytes(where: str, data: bytes, entry: dict) -> None:
+    """Size and sha256 against the manifest entry; `where` names the file or URL in errors."""
+    if len(data) != entry["bytes"]:
+        raise ShardError(f"{where}: {len(data)} bytes, manifest says {entry['bytes']} (truncated or replaced?)")
+    digest = hashlib.sha256(data).hexdigest()
+    if digest != entry["sha256"]:
+        raise ShardError(f"{where}: sha256 {digest} does not match the manifest's {entry['sha256']}")
 
 
 def iter_shard(path: Path, data: bytes) -> Iterator[tuple[str, bytes]]:

@@ -6,7 +6,6 @@ stream needs to plan an epoch. Shard bytes and member indexes are read later, on
 
 from __future__ import annotations
 
-import hashlib
 import io
 import json
 import tarfile
@@ -14,40 +13,18 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from smartpretrain.schema.manifest import (
-    MANIFEST_FORMAT,
     MANIFEST_NAME,
     MEMBER_SUFFIX,
     ManifestError,
+    check_manifest,
     find_manifests,
     load_manifest,
 )
-from smartpretrain.schema.scenario import SCHEMA_VERSION
-from smartpretrain.schema.shards import ShardError, read_shard_bytes
-from smartpretrain.schema.versioning import check_compatible
+from smartpretrain.schema.shards import ShardError, read_shard_bytes, verify_shard_bytes
 
 from .remote import FSSPEC_SCHEMES, RemoteError, _filesystem, fetch, is_url, join_url, parent_url
 
 Member = tuple[str, int, int]  # (key, data offset in the tar, size)
-
-
-def check_manifest(manifest: object, where: str) -> dict:
-    """The checks of `load_manifest`, for manifest bytes that did not come from a local file."""
-    if not isinstance(manifest, dict) or manifest.get("format") != MANIFEST_FORMAT:
-        raise ManifestError(f"{where}: not a {MANIFEST_FORMAT} manifest")
-    check_compatible(str(manifest.get("schema_version")), SCHEMA_VERSION)
-    for key in ("shards", "counts", "codec", "dataset", "split"):
-        if key not in manifest:
-            raise ManifestError(f"{where}: manifest lacks {key!r}")
-    return manifest
-
-
-def verify_bytes(where: str, data: bytes, entry: dict) -> None:
-    """Same checks and messages as `read_shard_bytes`, for bytes fetched over the network."""
-    if len(data) != entry["bytes"]:
-        raise ShardError(f"{where}: {len(data)} bytes, manifest says {entry['bytes']} (truncated or replaced?)")
-    digest = hashlib.sha256(data).hexdigest()
-    if digest != entry["sha256"]:
-        raise ShardError(f"{where}: sha256 {digest} does not match the manifest's {entry['sha256']}")
 
 
 def tar_members(where: str, data: bytes) -> list[Member]:
@@ -95,7 +72,7 @@ class ShardSet:
         except RemoteError as exc:
             raise ShardError(f"{where}: {exc}") from exc
         if verify:
-            verify_bytes(where, data, entry)
+            verify_shard_bytes(where, data, entry)
         return data
 
     def members(self, shard: int, data: bytes) -> list[Member]:
