@@ -133,34 +133,33 @@ def waymo(
     _run_converter("waymo", src, out, split, map_spacing, horizon, tracks, shard_size, workers, part, codec, quiet)
 
 
+# The options every sample generator shares.
+SampleOutOpt = Annotated[Path, typer.Option("--out", "-o", help="Folder to write the native files into.")]
+ScenariosOpt = Annotated[int, typer.Option(help="Number of scenarios.")]
+SeedOpt = Annotated[int, typer.Option(help="Random seed; the same seed writes the same files.")]
+
+
 @sample_app.command("argoverse2")
 def sample_argoverse2(
-    out: Path = typer.Option(..., "--out", "-o", help="Folder to write <split>/<id>/ scenario folders into."),
-    scenarios: int = typer.Option(20, help="Number of scenarios."),
-    seed: int = typer.Option(0, help="Random seed; the same seed writes the same files."),
-    split: str = typer.Option("train", help="Split to write ('test' writes history only, as AV2 does)."),
-    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
+    out: SampleOutOpt, scenarios: ScenariosOpt = 20, seed: SeedOpt = 0,
+    split: Annotated[str, typer.Option(help="Split to write ('test' writes history only, as AV2 does).")] = "train",
+    quiet: QuietOpt = False,
 ) -> None:
-    """Simulate traffic scenes and write them as native Argoverse 2 files (av2's own parquet serializer)."""
+    """Simulate traffic scenes and write <out>/<split>/<id>/ as native Argoverse 2 files (av2's own serializer)."""
     from .argoverse2.write import write_sample
 
     paths = write_sample(out / split, scenarios, seed, split=split, progress=not quiet)
     typer.echo(f"wrote {len(paths)} Argoverse 2 scenarios to {out / split}")
 
 
-if __name__ == "__main__":
-    app()
-
-
 @sample_app.command("argoverse1")
 def sample_argoverse1(
-    out: Path = typer.Option(..., "--out", "-o", help="Folder to write <split>/data/<seq>.csv and maps/ into."),
-    scenarios: int = typer.Option(20, help="Number of sequences."),
-    seed: int = typer.Option(0, help="Random seed; the same seed writes the same files."),
-    split: str = typer.Option("train", help="Split to write ('test_obs' writes the 20 observed steps only)."),
-    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
+    out: SampleOutOpt, scenarios: ScenariosOpt = 20, seed: SeedOpt = 0,
+    split: Annotated[str, typer.Option(help="Split to write ('test_obs' writes the 20 observed steps only).")
+                     ] = "train",
+    quiet: QuietOpt = False,
 ) -> None:
-    """Simulate traffic scenes and write AV1 CSVs plus the city vector maps (argoverse-api XML) they lie in."""
+    """Simulate traffic scenes and write <out>/<split>/data/<seq>.csv plus the city maps in <out>/maps/."""
     from .argoverse1.write import write_sample
 
     paths = write_sample(out, scenarios, seed, split=split, progress=not quiet)
@@ -169,14 +168,17 @@ def sample_argoverse1(
 
 @sample_app.command("waymo")
 def sample_waymo(
-    out: Path = typer.Option(..., "--out", "-o", help="Folder to write <split>/*.tfrecord into."),
-    scenarios: int = typer.Option(20, help="Number of scenarios."),
-    seed: int = typer.Option(0, help="Random seed; the same seed writes the same files."),
-    split: str = typer.Option("training", help="Split to write ('testing' writes the 11 history steps only)."),
-    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
+    out: SampleOutOpt, scenarios: ScenariosOpt = 20, seed: SeedOpt = 0,
+    split: Annotated[str, typer.Option(help="Split to write ('testing' writes the 11 history steps only).")
+                     ] = "training",
+    quiet: QuietOpt = False,
 ) -> None:
-    """Simulate traffic scenes and write them as WOMD TFRecords of Scenario protos."""
+    """Simulate traffic scenes and write <out>/<split>/*.tfrecord of WOMD Scenario protos."""
     from .waymo.write import write_sample
 
     paths = write_sample(out / split, scenarios, seed, split=split, progress=not quiet)
     typer.echo(f"wrote {scenarios} Waymo scenarios in {len(paths)} TFRecord file(s) to {out / split}")
+
+
+if __name__ == "__main__":
+    app()
