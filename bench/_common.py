@@ -9,6 +9,7 @@ import os
 import platform
 import statistics
 import sys
+import time
 from pathlib import Path
 
 
@@ -68,3 +69,21 @@ def write_json(path: Path | None, figures: dict) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(figures, indent=2) + "\n")
     print(f"\nfigures written to {path}")
+
+
+def time_conversion(dataset: str, items: list, split: str, config) -> tuple[float, float]:  # noqa: ANN001
+    """Seconds spent in the dataset's read_scenario and in encode over the items (the conversion work)."""
+    from smartpretrain.convert.datasets import get_format
+    from smartpretrain.schema import encode
+
+    read = get_format(dataset).read
+    t_read = t_encode = 0.0
+    for item in items:
+        t0 = time.perf_counter()
+        scenario, _ = read(str(item), split, config)
+        t1 = time.perf_counter()
+        encode(scenario, config.codec)
+        t_encode += time.perf_counter() - t1
+        t_read += t1 - t0
+    return t_read, t_encode
+

@@ -28,7 +28,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from _common import REPO, loadavg, machine, median, table, write_json  # noqa: E402
+from _common import REPO, loadavg, machine, median, table, time_conversion, write_json  # noqa: E402
 
 REAL_CSVS = REPO / ".." / "shared" / "data" / "real" / "argoverse1" / "train" / "data"
 TARGETS = {"conversion_vs_csv_read": 5.0, "workers2_vs_workers1": 1.8}
@@ -40,22 +40,6 @@ def bare_read(items: list[str]) -> None:
 
     for item in items:
         pl.read_csv(item)
-
-
-def conversion(items: list[str], config) -> tuple[float, float]:  # noqa: ANN001
-    """read_scenario and encode seconds over the items."""
-    from smartpretrain.convert.argoverse1.read import read_scenario
-    from smartpretrain.schema import encode
-
-    t_read = t_encode = 0.0
-    for item in items:
-        t0 = time.perf_counter()
-        scenario, _ = read_scenario(item, SPLIT, config)
-        t1 = time.perf_counter()
-        encode(scenario, config.codec)
-        t_encode += time.perf_counter() - t1
-        t_read += t1 - t0
-    return t_read, t_encode
 
 
 _CHILD = """
@@ -105,13 +89,13 @@ def measure(name: str, items: list[str], map_dir: Path, repeats: int) -> dict:
     for item in items:
         Path(item).read_bytes()
     bare_read(items[:3])
-    conversion(items[:3], config)
+    time_conversion("argoverse1", items[:3], SPLIT, config)
     runs: dict[str, list[float]] = {"csv_read": [], "read_scenario": [], "encode": [], "conversion": []}
     for _ in range(repeats):
         t0 = time.perf_counter()
         bare_read(items)
         runs["csv_read"].append(time.perf_counter() - t0)
-        t_read, t_encode = conversion(items, config)
+        t_read, t_encode = time_conversion("argoverse1", items, SPLIT, config)
         runs["read_scenario"].append(t_read)
         runs["encode"].append(t_encode)
         runs["conversion"].append(t_read + t_encode)

@@ -24,7 +24,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from _common import REPO, loadavg, machine, median, table, write_json  # noqa: E402
+from _common import REPO, loadavg, machine, median, table, time_conversion, write_json  # noqa: E402
 
 TARGETS = {"conversion_vs_parse": 1.5, "workers2_vs_workers1": 1.8}
 SPLIT = "training"
@@ -39,21 +39,6 @@ def bare_parse(items: list[str]) -> None:
     for item in items:
         path, index, offset, length, _ = parse_item(item)
         scenario_pb2.Scenario.FromString(read_record(path, offset, length, index))
-
-
-def conversion(items: list[str], config) -> tuple[float, float]:  # noqa: ANN001
-    from smartpretrain.convert.waymo.read import read_scenario
-    from smartpretrain.schema import encode
-
-    t_read = t_encode = 0.0
-    for item in items:
-        t0 = time.perf_counter()
-        scenario, _ = read_scenario(item, SPLIT, config)
-        t1 = time.perf_counter()
-        encode(scenario, config.codec)
-        t_encode += time.perf_counter() - t1
-        t_read += t1 - t0
-    return t_read, t_encode
 
 
 def timed(fn) -> float:  # noqa: ANN001
@@ -100,12 +85,12 @@ def main(argv: list[str] | None = None) -> int:
         if REAL.is_file():
             sets["real"] = discover(REAL)[SPLIT] * args.real_repeats
         bare_parse(items[:3])
-        conversion(items[:3], config)
+        time_conversion("waymo", items[:3], SPLIT, config)
         runs: dict[str, list[float]] = {}
         for rep in range(args.repeats):
             for name, its in sets.items():
                 runs.setdefault(f"{name}_parse", []).append(timed(lambda its=its: bare_parse(its)) / len(its))
-                t_read, t_encode = conversion(its, config)
+                t_read, t_encode = time_conversion("waymo", its, SPLIT, config)
                 runs.setdefault(f"{name}_read", []).append(t_read / len(its))
                 runs.setdefault(f"{name}_encode", []).append(t_encode / len(its))
                 runs.setdefault(f"{name}_conversion", []).append((t_read + t_encode) / len(its))
