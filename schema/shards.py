@@ -10,7 +10,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from .codec import DecodeError, decode
-from .manifest import MEMBER_SUFFIX, ManifestError, find_manifests, load_manifest
+from .manifest import MEMBER_SUFFIX, find_manifests, load_manifest
 from .scenario import Scenario
 
 
@@ -76,8 +76,5 @@ def iter_manifest(manifest_path: Path, verify: bool = True) -> Iterator[Sample]:
 
 def iter_scenarios(path: Path, verify: bool = True) -> Iterator[Sample]:
     """Every scenario under a manifest, shard-set folder or folder of shard sets."""
-    manifests = find_manifests(Path(path))
-    if not manifests:
-        raise ManifestError(f"no shard sets under {path}")
-    for manifest in manifests:
+    for manifest in find_manifests(Path(path)):  # raises ManifestError when there is none
         yield from iter_manifest(manifest, verify)
