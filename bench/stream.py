@@ -25,6 +25,7 @@ from smartpretrain.convert.writer import convert_split
 from smartpretrain.schema.codec import encode
 from smartpretrain.schema.shards import iter_scenarios
 from smartpretrain.train.collate import collate_pairs
+from smartpretrain.train.loader import BatchLoader
 from smartpretrain.train.stream import ShardStream
 from smartpretrain.train.views import sample_pair
 from torch.utils.data import DataLoader, IterableDataset
@@ -112,13 +113,18 @@ def main() -> None:
         print(f"ShardStream decode           {decoded:9.0f} scenarios/s  ({decoded / raw:.2f}x raw)")
         one = None
         for workers in (0, 1, 2):
-            # Collate in the workers, as a trainer does: tensors cross the process boundary, not Python objects.
-            loader = DataLoader(Pairs(stream, args.history), batch_size=args.batch_size, num_workers=workers,
-                                collate_fn=collate_pairs)
+            # Collate in the workers, as a trainer does; BatchLoader hands batches over as pickled numpy arrays.
+            loader = BatchLoader(Pairs(stream, args.history), batch_size=args.batch_size, num_workers=workers,
+                                 collate_fn=collate_pairs)
             pairs, _ = rate(lambda loader=loader: sum(len(b["scenario_id"]) for b in loader))
             one = pairs if workers == 1 else one
             extra = f", {pairs / one:.2f}x 1 worker" if workers == 2 else ""
             print(f"pairs with targets, {workers} workers {pairs:9.0f} pairs/s      ({pairs / raw:.2f}x raw{extra})")
+            if workers == 1:
+                plain = DataLoader(Pairs(stream, args.history), batch_size=args.batch_size, num_workers=1,
+                                   collate_fn=collate_pairs)
+                torch_path, _ = rate(lambda plain=plain: sum(len(b["scenario_id"]) for b in plain))
+                print(f"  (plain DataLoader, 1 worker {torch_path:9.0f} pairs/s: tensors through shared memory)")
 
 
 if __name__ == "__main__":
