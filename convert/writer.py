@@ -9,13 +9,9 @@ The same input and config always give the same bytes (sorted input, fixed tar he
 from __future__ import annotations
 
 import hashlib
-import io
 import json
 import multiprocessing
-import os
-import re
 import sys
-import tarfile
 import traceback
 from collections import Counter
 from collections.abc import Iterator
@@ -27,25 +23,12 @@ from tqdm import tqdm
 
 from ..schema import AgentType, ValidationError, encode, validate
 from ..schema.manifest import MANIFEST_FORMAT, MANIFEST_NAME, SKIPPED_NAME, member_name
+from ..schema.setio import atomic_write, record_name, shard_name, tar_bytes
+from ..schema.setio import sample_key as shard_key
 from .config import ConvertConfig
 from .datasets import get_format
 from .errors import OutputConflict, SkipScenario
 from .tracks import TrackStats
-
-_UNSAFE = re.compile(r"[^A-Za-z0-9_-]")
-
-
-def shard_key(dataset: str, split: str, scenario_id: str) -> str:
-    """webdataset key `<dataset>/<split>/<id>`: dots and other separators would split the key, so replace them."""
-    return f"{dataset}/{split}/{_UNSAFE.sub('_', scenario_id)}"
-
-
-def shard_name(index: int) -> str:
-    return f"shard-{index:06d}.tar"
-
-
-def record_name(index: int) -> str:
-    return f"shard-{index:06d}.json"
 
 
 @dataclass(frozen=True)
@@ -66,30 +49,6 @@ def plan_shards(items: list[str | Path], shard_size: int) -> list[tuple[int, tup
 def inputs_digest(items: tuple[str, ...]) -> str:
     """Identity of a shard's inputs by name (not absolute path), so a moved source still resumes."""
     return hashlib.sha256("\n".join(Path(i).name for i in items).encode()).hexdigest()[:16]
-
-
-def _atomic_write(path: Path, data: bytes) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
-def _tar_bytes(members: list[tuple[str, bytes]]) -> tuple[bytes, list[list]]:
-    """A tar with fixed headers (mtime 0, uid/gid 0, mode 0644) and each member's data offset and size."""
-    buffer = io.BytesIO()
-    index: list[list] = []
-    with tarfile.open(fileobj=buffer, mode="w", format=tarfile.PAX_FORMAT) as tar:
-        for name, data in members:
-            info = tarfile.TarInfo(name)
-            info.size, info.mtime, info.mode = len(data), 0, 0o644
-            info.uid = info.gid = 0
-            info.uname = info.gname = ""
-            tar.addfile(info, io.BytesIO(data))
-            index.append([name, tar.offset - len(data) - (-len(data) % tarfile.BLOCKSIZE), len(data)])
-    return buffer.getvalue(), index
 
 
 def convert_shard(task: ShardTask) -> dict:
@@ -123,8 +82,8 @@ def convert_shard(task: ShardTask) -> dict:
         stats.add(scenario_stats)
         agent_types.update(AgentType(t).name.lower() for t in scenario.agent_type.tolist())
     out_dir = Path(task.out_dir)
-    data, index = _tar_bytes(members)
-    _atomic_write(out_dir / shard_name(task.index), data)
+    data, index = tar_bytes(members)
+    atomic_write(out_dir / shard_name(task.index), data)
     record = {
         "shard": shard_name(task.index),
         "index": task.index,
@@ -139,7 +98,7 @@ def convert_shard(task: ShardTask) -> dict:
         "agents_by_type": dict(sorted(agent_types.items())),
         "members": index,
     }
-    _atomic_write(out_dir / record_name(task.index), json.dumps(record, indent=1).encode())
+    atomic_write(out_dir / record_name(task.index), json.dumps(record, indent=1).encode())
     return record
 
 
@@ -254,13 +213,13 @@ def convert_split(items: list[str | Path], out_dir: Path, split: str, config: Co
     manifest = build_manifest(config.dataset, split, config, present, len(plan))
     if manifest["complete"]:
         skipped_lines = [json.dumps({**s, "shard": r["shard"]}) for r in present for s in r["skipped"]]
-        _atomic_write(out_dir / SKIPPED_NAME, "".join(line + "\n" for line in skipped_lines).encode())
-        _atomic_write(out_dir / MANIFEST_NAME, json.dumps(manifest, indent=2).encode())
+        atomic_write(out_dir / SKIPPED_NAME, "".join(line + "\n" for line in skipped_lines).encode())
+        atomic_write(out_dir / MANIFEST_NAME, json.dumps(manifest, indent=2).encode())
     else:
         mine_records = [done[i] for i, _ in mine]
         part_manifest = build_manifest(config.dataset, split, config, mine_records, len(mine))
         part_manifest["complete"] = False  # this part is done, the split is not: `sp-shards merge` joins parts
         part_manifest["part"] = {"index": part_index, "count": parts, "shards_in_split": len(plan)}
-        _atomic_write(out_dir / f"manifest.part-{part_index}-of-{parts}.json",
+        atomic_write(out_dir / f"manifest.part-{part_index}-of-{parts}.json",
                       json.dumps(part_manifest, indent=2).encode())
     return ConversionResult(out_dir, manifest, len(todo), reused)

@@ -1,4 +1,8 @@
-"""`sp-shards`: list, dump and validate shard sets (for users of the shards, in any language)."""
+"""`sp-shards`: list, dump, validate, describe, draw, merge, derive, leak-check and serve shard sets.
+
+Each command's logic lives in its own module (stats, show, merge, select, leakage, serve); this file only parses
+options, maps errors to one clear line on stderr and an exit code.
+"""
 
 from __future__ import annotations
 
@@ -17,8 +21,11 @@ from .shards import ShardError, iter_scenarios, iter_shard, read_shard_bytes
 from .validate import ValidationError, validate
 from .versioning import SchemaVersionError
 
-app = typer.Typer(help="Inspect SmartPretrain shard sets: list them, dump scenarios as JSON, validate them.",
+app = typer.Typer(help="Inspect and manage SmartPretrain shard sets (schema/SCHEMA.md): ls, dump, validate, stats, "
+                       "show, merge, filter, split, check-leakage, serve (schema/SERVING.md).",
                   no_args_is_help=True, add_completion=False)
+# What a damaged, mismatched or foreign input raises: every command turns these into `error: ...`, exit 1.
+INPUT_ERRORS = (ManifestError, ShardError, DecodeError, SchemaVersionError, OSError)
 
 
 def _fail(message: str, code: int = 1) -> typer.Exit:
@@ -142,6 +149,213 @@ def validate_cmd(
     typer.echo(f"{checked} scenarios in {len(manifests)} shard set(s) checked, {len(failures)} failure(s)")
     if failures:
         raise typer.Exit(1)
+
+
+@app.command()
+def stats(
+    paths: list[Path] = typer.Argument(..., help="Manifests, shard-set folders or folders above them."),
+    json_out: Path = typer.Option(None, "--json", help="Write the JSON report here ('-': stdout, instead of "
+                                                       "the Markdown)."),
+    markdown_out: Path = typer.Option(None, "--markdown", "--md", help="Write the Markdown report here "
+                                                                      "(default: stdout)."),
+    png_dir: Path = typer.Option(None, "--png-dir", help="Write one PNG of histograms per dataset here."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
+) -> None:
+    """Per-dataset report: scenarios, agents by type/category, complete vs incomplete tracks before filtering,
+    valid-length histogram, polylines by type, points per polyline, skip reasons. Checks every sha256."""
+    from . import stats as stats_mod
+
+    try:
+        rep = stats_mod.report(stats_mod.collect(list(paths), progress=not quiet))
+    except INPUT_ERRORS as exc:
+        raise _fail(str(exc)) from exc
+    text = json.dumps(rep, indent=2)
+    if json_out is not None and str(json_out) != "-":
+        json_out.parent.mkdir(parents=True, exist_ok=True)
+        json_out.write_text(text + "\n")
+    md = stats_mod.markdown(rep)
+    if markdown_out is not None:
+        markdown_out.parent.mkdir(parents=True, exist_ok=True)
+        markdown_out.write_text(md)
+    if json_out is not None and str(json_out) == "-":
+        sys.stdout.write(text + "\n")
+    elif markdown_out is None:
+        sys.stdout.write(md)
+    if png_dir is not None:
+        for png in stats_mod.write_pngs(rep, png_dir):
+            typer.echo(f"wrote {png}", err=True)
+    for dataset in rep["datasets"].values():
+        for warning in dataset["total"]["warnings"]:
+            typer.echo(f"warning: {warning}", err=True)
+
+
+def _size(text: str) -> tuple[int, int]:
+    try:
+        width, height = (int(v) for v in text.lower().split("x"))
+    except ValueError as exc:
+        raise typer.BadParameter(f"--size must look like 1000x800, got {text!r}") from exc
+    if not (64 <= width <= 8000 and 64 <= height <= 8000):
+        raise typer.BadParameter("--size: each side between 64 and 8000 pixels")
+    return width, height
+
+
+@app.command()
+def show(
+    path: Path = typer.Argument(..., help="A manifest, shard-set folder or folder above them."),
+    scenario: str = typer.Option(None, "--scenario", "-s", help="The scenario id to draw (its true id, as in dump)."),
+    out: Path = typer.Option(..., "--out", "-o", help="PNG file (one scenario) or folder (with --all)."),
+    all_: bool = typer.Option(False, "--all", help="Draw a gallery: one PNG per scenario into the --out folder."),
+    limit: int = typer.Option(12, help="With --all: at most this many scenarios (0: all)."),
+    size: str = typer.Option("1000x1000", help="Image size in pixels, WIDTHxHEIGHT."),
+) -> None:
+    """Draw a scenario: map polylines by type, agent histories (solid) and futures (dashed) coloured by type,
+    focal (star) and ego (square) at the current step."""
+    from . import show as show_mod
+
+    pixels = _size(size)
+    if all_ == (scenario is not None):
+        raise _fail("give either --scenario ID or --all", 2)
+    try:
+        if all_:
+            written = list(show_mod.gallery(path, out, limit, pixels))
+            typer.echo(f"wrote {len(written)} picture(s) to {out}")
+        else:
+            png = show_mod.render(show_mod.find_scenario(path, scenario), out, pixels)
+            typer.echo(f"wrote {png}")
+    except show_mod.ScenarioNotFound as exc:
+        raise _fail(str(exc)) from exc
+    except INPUT_ERRORS as exc:
+        raise _fail(str(exc)) from exc
+
+
+@app.command()
+def merge(
+    parts: list[Path] = typer.Argument(..., help="Output folders of `sp-convert --part i/n` runs (searched for "
+                                                 "manifest.part-*-of-*.json), or part manifests."),
+    out: Path = typer.Option(..., "--out", "-o", help="The merged manifest.json to write (or its folder); shards "
+                                                      "from other folders are hard-linked or copied beside it."),
+) -> None:
+    """Join the part manifests of one split into one complete, checked manifest. Refuses parts made with another
+    schema or converter config (naming both), and any shard missing or not matching its sha256."""
+    from .merge import MergeError
+    from .merge import merge as merge_parts
+
+    try:
+        manifest_path, manifest = merge_parts(list(parts), out)
+    except (MergeError, OSError) as exc:
+        raise _fail(str(exc)) from exc
+    counts = manifest["counts"]
+    typer.echo(f"{manifest['dataset']}/{manifest['split']}: {len(manifest['shards'])} shards, {counts['written']} "
+               f"scenarios ({counts['skipped']} skipped) -> {manifest_path}")
+
+
+def _ids(ids: list[str] | None, ids_file: Path | None) -> frozenset[str]:
+    from .select import read_ids
+
+    return frozenset(ids or ()) | (read_ids(ids_file) if ids_file else frozenset())
+
+
+def _report_written(written: list[tuple[Path, dict]]) -> None:
+    for path, manifest in written:
+        typer.echo(f"{manifest['dataset']}/{manifest['split']}: {manifest['counts']['written']} scenarios in "
+                   f"{len(manifest['shards'])} shard(s) -> {path}")
+    if not written:
+        typer.echo("nothing matched: no set written", err=True)
+
+
+@app.command("filter")
+def filter_cmd(
+    paths: list[Path] = typer.Argument(..., help="Source manifests, shard-set folders or folders above them."),
+    out: Path = typer.Option(..., "--out", "-o", help="Output root: sets go to OUT/<dataset>/<split>/."),
+    scenario_id: list[str] = typer.Option(None, "--id", help="Keep this scenario id (repeatable)."),
+    ids_file: Path = typer.Option(None, "--ids-file", help="Keep the ids in this file (one per line)."),
+    exclude_file: Path = typer.Option(None, "--exclude-file", help="Drop the ids in this file."),
+    city: list[str] = typer.Option(None, "--city", help="Keep scenarios of this city (repeatable)."),
+    min_agents: int = typer.Option(None, help="Keep scenarios with at least this many stored agents."),
+    max_agents: int = typer.Option(None, help="Keep scenarios with at most this many stored agents."),
+    split_name: str = typer.Option(None, "--split", help="Name of the output split (default: the source's)."),
+    shard_size: int = typer.Option(None, help="Scenarios per output shard (default: the source's)."),
+) -> None:
+    """Write a new shard set (same format, valid for `validate`) with the scenarios that match every criterion."""
+    from .select import Criteria, SelectError, filter_sets, read_ids
+
+    try:
+        criteria = Criteria(ids=_ids(scenario_id, ids_file), cities=frozenset(city or ()), min_agents=min_agents,
+                            max_agents=max_agents,
+                            exclude_ids=read_ids(exclude_file) if exclude_file else frozenset())
+        _report_written(filter_sets(list(paths), out, criteria, shard_size=shard_size, split_name=split_name))
+    except (SelectError, *INPUT_ERRORS) as exc:
+        raise _fail(str(exc)) from exc
+
+
+@app.command("split")
+def split_cmd(
+    paths: list[Path] = typer.Argument(..., help="Source manifests, shard-set folders or folders above them."),
+    out: Path = typer.Option(..., "--out", "-o", help="Output root: sets go to OUT/<dataset>/<name>/."),
+    into: list[str] = typer.Option(None, "--into", help="NAME=IDS_FILE: the ids in the file become split NAME "
+                                                        "(repeatable; an id in two lists is refused)."),
+    rest: str = typer.Option(None, help="Split name for the scenarios in no list (default: drop them)."),
+    by_city: bool = typer.Option(False, "--by-city", help="One split '<split>-<city>' per city instead."),
+    shard_size: int = typer.Option(None, help="Scenarios per output shard (default: the source's)."),
+) -> None:
+    """Partition shard sets into new named splits, by id lists or by city; samples get the new split name."""
+    from .select import SelectError, read_ids, split_sets
+
+    try:
+        lists = {}
+        for spec in into or []:
+            name, sep, file = spec.partition("=")
+            if not sep or not name or not file:
+                raise SelectError(f"--into must look like NAME=IDS_FILE, got {spec!r}")
+            lists[name] = read_ids(Path(file))
+        _report_written(split_sets(list(paths), out, lists, rest=rest, by_city=by_city, shard_size=shard_size))
+    except (SelectError, *INPUT_ERRORS) as exc:
+        raise _fail(str(exc)) from exc
+
+
+@app.command("check-leakage")
+def check_leakage(
+    paths: list[Path] = typer.Argument(..., help="Shard sets (manifests or folders) to compare, e.g. train and val "
+                                                 "roots, or one folder above all splits."),
+    json_out: Path = typer.Option(None, "--json", help="Write the JSON report here ('-': stdout)."),
+    content: bool = typer.Option(False, "--content", help="Also flag identical agent tracks under other ids."),
+) -> None:
+    """Report scenario ids present in more than one split or set (exit code 1 when any is found)."""
+    from . import leakage
+
+    try:
+        rep = leakage.check(list(paths), content=content)
+    except INPUT_ERRORS as exc:
+        raise _fail(str(exc), 2) from exc
+    text = json.dumps(rep, indent=2)
+    if json_out is not None and str(json_out) == "-":
+        sys.stdout.write(text + "\n")
+    else:
+        if json_out is not None:
+            json_out.write_text(text + "\n")
+        typer.echo(leakage.summary(rep))
+    if rep["leakage"]:
+        raise typer.Exit(1)
+
+
+@app.command()
+def serve(
+    root: Path = typer.Argument(Path("shards"), help="Folder to serve (its files only, no listings)."),
+    port: int = typer.Option(8000, help="TCP port (0: any free port)."),
+    host: str = typer.Option("127.0.0.1", help="Address to bind (0.0.0.0 to share on the network)."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No request log."),
+) -> None:
+    """Serve a shard tree over HTTP for a quick share: Range requests (206/416), no directory traversal, immutable
+    caching for shards. For production see schema/SERVING.md (nginx, object stores)."""
+    from .serve import make_server, serve_until_interrupted
+
+    try:
+        server = make_server(root, host, port, quiet)
+    except OSError as exc:
+        raise _fail(str(exc)) from exc
+    bound_host, bound_port = server.server_address[:2]
+    typer.echo(f"serving {root} at http://{bound_host}:{bound_port}/ (Ctrl-C stops)", err=True)
+    serve_until_interrupted(server)
 
 
 if __name__ == "__main__":

@@ -1,0 +1,159 @@
+"""`sp-shards show`: draw one scenario (map by type, agent histories and futures, focal/ego, current step).
+
+A picture is the fastest check that a conversion is right (frames, units, roles, map alignment); the member-offset
+index lets us fetch one scenario out of a large set without reading every shard.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+
+from .codec import decode
+from .enums import AgentType, PolylineType
+from .manifest import MEMBER_SUFFIX, find_manifests, load_manifest
+from .scenario import Scenario
+from .setio import sample_key
+from .shards import iter_scenarios
+
+MAP_STYLE: dict[int, tuple[str, float, str]] = {  # PolylineType -> (colour, line width, line style)
+    PolylineType.LANE_CENTERLINE: ("#9e9e9e", 0.8, "--"),
+    PolylineType.LANE_BOUNDARY: ("#5f6b7a", 0.9, "-"),
+    PolylineType.ROAD_LINE: ("#c9a227", 0.9, "-"),
+    PolylineType.ROAD_EDGE: ("#222222", 1.3, "-"),
+    PolylineType.CROSSWALK: ("#e07b39", 1.0, "-"),
+    PolylineType.STOP_SIGN: ("#d62728", 1.0, "-"),
+    PolylineType.SPEED_BUMP: ("#8c564b", 1.0, "-"),
+    PolylineType.DRIVEWAY: ("#7f7f7f", 0.8, ":"),
+    PolylineType.DRIVABLE_AREA: ("#bcd4e6", 0.8, "-"),
+}
+AGENT_COLOURS = ["#7f7f7f", "#1f77b4", "#2ca02c", "#9467bd", "#17becf", "#8c564b", "#bcbd22", "#c7c7c7",
+                 "#e377c2", "#ff7f0e", "#aaaaaa"]
+
+
+class ScenarioNotFound(LookupError):
+    """No scenario with that id in the given shard sets."""
+
+
+def _by_index(manifest_path: Path, scenario_id: str) -> Scenario | None:
+    """Read one scenario through the per-shard member-offset index (one seek, no full shard read)."""
+    manifest = load_manifest(manifest_path)
+    root = manifest_path.parent
+    wanted = sample_key(manifest["dataset"], manifest["split"], scenario_id) + MEMBER_SUFFIX
+    for entry in manifest["shards"]:
+        try:
+            members = json.loads((root / entry["index"]).read_text())["members"]
+        except (KeyError, OSError, ValueError):
+            return None  # no usable record: the caller scans instead
+        for name, offset, size in members:
+            if name == wanted:
+                with open(root / entry["path"], "rb") as f:
+                    f.seek(int(offset))
+                    scenario = decode(f.read(int(size)))
+                if scenario.scenario_id == scenario_id:
+                    return scenario
+    return None
+
+
+def find_scenario(path: Path, scenario_id: str) -> Scenario:
+    """The scenario `scenario_id` under `path` (a manifest, set folder, or folder above sets)."""
+    manifests = find_manifests(Path(path))
+    for manifest_path in manifests:
+        found = _by_index(manifest_path, scenario_id)
+        if found is not None:
+            return found
+    for sample in iter_scenarios(path):  # ids whose sanitized key collides, or sets without records
+        if sample.scenario.scenario_id == scenario_id:
+            return sample.scenario
+    raise ScenarioNotFound(f"no scenario {scenario_id!r} under {path}")
+
+
+def _view_box(sc: Scenario, margin: float = 15.0, min_span: float = 60.0) -> tuple[float, float, float, float]:
+    """Frame the agents (not the whole map, which may reach far out) with a margin."""
+    points = sc.position[sc.valid][:, :2]
+    if len(points) == 0:
+        points = sc.map_points[:, :2] if len(sc.map_points) else np.zeros((1, 2), np.float32)
+    lo, hi = points.min(axis=0) - margin, points.max(axis=0) + margin
+    centre, span = (lo + hi) / 2, max(float((hi - lo).max()), min_span)
+    return centre[0] - span / 2, centre[0] + span / 2, centre[1] - span / 2, centre[1] + span / 2
+
+
+def render(sc: Scenario, out: Path, size: tuple[int, int] = (1000, 1000), dpi: int = 100) -> Path:
+    """Write a PNG of `sc`: history solid, future dashed, a dot at the current step; star focal, square ego."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.collections import LineCollection
+    from matplotlib.lines import Line2D
+
+    fig, ax = plt.subplots(figsize=(size[0] / dpi, size[1] / dpi), dpi=dpi)
+    handles = []
+    for ptype in sorted(set(sc.polyline_type.tolist())):
+        colour, width, style = MAP_STYLE.get(ptype, ("#cccccc", 0.8, "-"))
+        lines = [sc.polyline(k)[:, :2] for k in np.flatnonzero(sc.polyline_type == ptype)]
+        single = [p for p in lines if len(p) == 1]
+        ax.add_collection(LineCollection([p for p in lines if len(p) > 1], colors=colour, linewidths=width,
+                                         linestyles=style, zorder=1))
+        if single:
+            pts = np.concatenate(single)
+            ax.scatter(pts[:, 0], pts[:, 1], s=25, marker="8", color=colour, zorder=2)
+        handles.append(Line2D([], [], color=colour, lw=width, ls=style, label=_name(PolylineType, ptype)))
+    current = int(sc.current_step)
+    steps = np.arange(sc.valid.shape[1])
+    for row in range(sc.num_agents):
+        colour = AGENT_COLOURS[int(sc.agent_type[row]) % len(AGENT_COLOURS)]
+        valid = sc.valid[row]
+        history, future = valid & (steps <= current), valid & (steps > current)
+        xy = sc.position[row, :, :2]
+        ax.plot(xy[history, 0], xy[history, 1], color=colour, lw=1.6, zorder=3)
+        ax.plot(xy[future, 0], xy[future, 1], color=colour, lw=1.2, ls="--", alpha=0.7, zorder=3)
+        if valid[current]:
+            ax.scatter(*xy[current], s=14, color=colour, zorder=4)
+        marker = "*" if sc.is_focal[row] else "s" if sc.is_ego[row] else None
+        if marker and valid.any():
+            at = xy[current] if valid[current] else xy[np.flatnonzero(valid)[-1]]
+            ax.scatter(*at, s=260 if marker == "*" else 120, marker=marker, facecolor=colour, edgecolor="black",
+                       linewidth=1.2, zorder=5)
+    for agent_type in sorted(set(sc.agent_type.tolist())):
+        handles.append(Line2D([], [], color=AGENT_COLOURS[agent_type % len(AGENT_COLOURS)], lw=2,
+                              label=_name(AgentType, agent_type)))
+    handles += [Line2D([], [], color="black", lw=1.6, label="history (to current step)"),
+                Line2D([], [], color="black", lw=1.2, ls="--", label="future"),
+                Line2D([], [], marker="*", ls="", markersize=12, markerfacecolor="white", color="black",
+                       label="focal"),
+                Line2D([], [], marker="s", ls="", markersize=8, markerfacecolor="white", color="black", label="ego")]
+    x0, x1, y0, y1 = _view_box(sc)
+    ax.set_xlim(x0, x1)
+    ax.set_ylim(y0, y1)
+    ax.set_aspect("equal")
+    ax.legend(handles=handles, loc="upper right", fontsize=7, framealpha=0.85)
+    ax.set_xlabel("x (m, minus origin)")
+    ax.set_ylabel("y (m)")
+    ax.set_title(f"{sc.dataset}/{sc.split} {sc.scenario_id}\n{sc.city or 'no city'} · {sc.num_agents} agents · "
+                 f"{sc.num_polylines} polylines · current step {current} (t = {current * sc.dt:.1f} s)", fontsize=9)
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=dpi)
+    plt.close(fig)
+    return out
+
+
+def _name(enum: type, value: int) -> str:
+    try:
+        return enum(value).name.lower()
+    except ValueError:
+        return str(value)
+
+
+def gallery(path: Path, out_dir: Path, limit: int, size: tuple[int, int] = (1000, 1000)) -> Iterator[Path]:
+    """A PNG for each of the first `limit` scenarios (0: all), named `<dataset>-<split>-<id>.png`."""
+    for count, sample in enumerate(iter_scenarios(path), 1):
+        sc = sample.scenario
+        name = sample_key(sc.dataset, sc.split, sc.scenario_id).replace("/", "-") + ".png"
+        yield render(sc, Path(out_dir) / name, size)
+        if limit and count >= limit:
+            return
