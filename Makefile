@@ -4,12 +4,24 @@ VENV   ?= .venv
 BIN    := $(VENV)/bin
 TORCH  := torch==2.13.0
 DEMO   ?= demo
+# make pretrain: which backbone, on which shards, on how many GPUs (0 = this process, CPU or one GPU)
+MODEL  ?= hivt
+GPUS   ?= 0
+EPOCHS ?= 4
+BATCH  ?= 16
+RUN    ?= runs/pretrain-$(MODEL)
+DEMO_TRAIN_SHARDS := $(DEMO)/shards/argoverse2/train $(DEMO)/shards/argoverse1/train $(DEMO)/shards/waymo/training
+SHARDS ?= $(DEMO_TRAIN_SHARDS)
+PRETRAIN_ARGS ?=
+SP_TRAIN = $(if $(filter-out 0,$(GPUS)),$(BIN)/torchrun --standalone --nproc-per-node $(GPUS) -m smartpretrain.train.cli,$(BIN)/sp-train)
 
-.PHONY: install test lint demo bench clean-demo help
+.PHONY: install test lint demo demo-shards pretrain bench clean-demo help
 
 help:
 	@echo "make install   create $(VENV) (torch CPU wheel first, then the package with test extras and WOMD protos)"
 	@echo "make demo      generate small native AV1/AV2/WOMD samples, convert them, validate and list the shards"
+	@echo "make pretrain  SmartPretrain MODEL=$(MODEL) on SHARDS (default: the demo's train shards, made if missing);"
+	@echo "               GPUS=8 runs torchrun + DDP; EPOCHS, BATCH, RUN, PRETRAIN_ARGS='--lr 1e-3 ...'; reruns resume"
 	@echo "make test      run the test suite (pytest)"
 	@echo "make lint      ruff"
 	@echo "make bench     conversion and codec benchmarks (prints ratios; minutes)"
@@ -30,7 +42,11 @@ test:
 lint:
 	$(BIN)/ruff check .
 
-demo:
+demo: demo-shards
+	$(BIN)/sp-shards validate $(DEMO)/shards
+	$(BIN)/sp-shards ls $(DEMO)/shards
+
+demo-shards:
 	$(BIN)/sp-convert sample argoverse2 --out $(DEMO)/native/argoverse2 --scenarios 48 --seed 0
 	$(BIN)/sp-convert sample argoverse2 --out $(DEMO)/native/argoverse2 --scenarios 8 --seed 1000 --split val
 	$(BIN)/sp-convert sample argoverse1 --out $(DEMO)/native/argoverse1 --scenarios 32 --seed 0
@@ -38,8 +54,16 @@ demo:
 	$(BIN)/sp-convert argoverse2 $(DEMO)/native/argoverse2 --out $(DEMO)/shards --shard-size 16 --workers 2
 	$(BIN)/sp-convert argoverse1 $(DEMO)/native/argoverse1/train --map-dir $(DEMO)/native/argoverse1/maps --out $(DEMO)/shards --shard-size 16
 	$(BIN)/sp-convert waymo $(DEMO)/native/waymo/training --out $(DEMO)/shards --shard-size 16
-	$(BIN)/sp-shards validate $(DEMO)/shards
-	$(BIN)/sp-shards ls $(DEMO)/shards
+
+pretrain:
+	@if [ "$(SHARDS)" = "$(DEMO_TRAIN_SHARDS)" ] && [ ! -f $(DEMO)/shards/waymo/training/manifest.json ]; then \
+		$(MAKE) demo-shards; fi
+	@if [ -f $(RUN)/config.json ]; then \
+		echo "$(RUN) exists: resuming it"; $(SP_TRAIN) pretrain --resume $(RUN); \
+	else \
+		$(SP_TRAIN) pretrain --model $(MODEL) $(foreach s,$(SHARDS),--shards $(s)) --epochs $(EPOCHS) \
+			--batch-size $(BATCH) --out $(RUN) $(PRETRAIN_ARGS); \
+	fi
 
 bench:
 	$(BIN)/python bench/convert_av2.py

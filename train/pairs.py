@@ -11,6 +11,7 @@ from __future__ import annotations
 import zlib
 from collections import Counter
 from collections.abc import Iterator
+from dataclasses import dataclass
 
 import numpy as np
 from torch.utils.data import IterableDataset
@@ -18,6 +19,14 @@ from torch.utils.data import IterableDataset
 from ..schema import Scenario
 from .stream import ShardStream
 from .views import WindowPair, draw_window_starts, pair_at
+
+
+@dataclass(frozen=True)
+class SkippedScenario:
+    """Stands in the stream for a scenario that gave no pair (see `WindowPairs(yield_skips=True)`)."""
+
+    scenario_id: str
+    reason: str
 
 
 def pair_rng(seed: int, epoch: int, scenario: Scenario) -> np.random.Generator:
@@ -29,24 +38,29 @@ def pair_rng(seed: int, epoch: int, scenario: Scenario) -> np.random.Generator:
 class WindowPairs(IterableDataset):
     """Yields WindowPair objects for a backbone with `history` steps; `skipped` counts what could not pair."""
 
-    def __init__(self, stream: ShardStream, history: int, *, seed: int = 0, ordered: bool = True) -> None:
+    def __init__(self, stream: ShardStream, history: int, *, seed: int = 0, ordered: bool = True,
+                 yield_skips: bool = False) -> None:
+        """`yield_skips=True` yields a `SkippedScenario` in place of a skipped one, one item per scenario: a
+        trainer batching them with the stream's batch size then consumes exactly the stream's chunks, so counting
+        items gives the stream position to save for an exact resume (skips must not shift it)."""
         if history < 1:
             raise ValueError(f"history must be >= 1, got {history}")
         self.stream, self.history, self.seed, self.ordered = stream, history, seed, ordered
+        self.yield_skips = yield_skips
         self.skipped: Counter = Counter()  # per process: each DataLoader worker counts its own
 
     def set_epoch(self, epoch: int) -> None:
         self.stream.set_epoch(epoch)
 
-    def __iter__(self) -> Iterator[WindowPair]:
+    def __iter__(self) -> Iterator[WindowPair | SkippedScenario]:
         for scenario in self.stream:
             starts = draw_window_starts(scenario.num_native_steps, self.history,
                                         pair_rng(self.seed, self.stream.epoch, scenario), ordered=self.ordered)
-            if starts is None:
-                self.skipped["too short for two windows"] += 1
+            pair = None if starts is None else pair_at(scenario, starts[0], starts[1], self.history)
+            if pair is not None:
+                yield pair
                 continue
-            pair = pair_at(scenario, starts[0], starts[1], self.history)
-            if pair is None:
-                self.skipped["no agent valid over both windows"] += 1
-                continue
-            yield pair
+            reason = "too short for two windows" if starts is None else "no agent valid over both windows"
+            self.skipped[reason] += 1
+            if self.yield_skips:
+                yield SkippedScenario(scenario.scenario_id, reason)

@@ -188,6 +188,11 @@ class ShardStream(IterableDataset):
             self.epoch, self._start = int(epoch), 0
         self._taken = 0
 
+    @property
+    def start(self) -> int:
+        """Position in this rank's list where the current epoch's iteration begins (> 0 only after a resume)."""
+        return self._start
+
     def state_dict(self, taken: int | None = None) -> dict:
         """(epoch, samples of this epoch consumed by this rank). `taken`: samples the trainer took since this
         iteration began (needed with DataLoader workers; without workers the stream counts them itself)."""

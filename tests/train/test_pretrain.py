@@ -1,0 +1,168 @@
+"""The pre-training loop, run folder, exact resume, encoder export and a 2-process DDP run, on real shards converted
+from generated AV2 data, with the small test backbone (tests/train/tiny_backbone.py) registered as "tiny"."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import socket
+from pathlib import Path
+
+import pytest
+import torch
+import torch.multiprocessing as mp
+from smartpretrain.convert.argoverse2.discover import discover
+from smartpretrain.convert.argoverse2.write import write_sample
+from smartpretrain.convert.config import ConvertConfig
+from smartpretrain.convert.writer import convert_split
+from smartpretrain.train.backbones import register
+from smartpretrain.train.cli import app
+from smartpretrain.train.export import load_encoder, read_encoder
+from smartpretrain.train.pretrain import PretrainConfig, pretrain
+from smartpretrain.train.run_folder import load_checkpoint
+from tiny_backbone import TinyBackbone
+from typer.testing import CliRunner
+
+register("tiny", TinyBackbone, {"tiny10": {"history_steps": 10, "embed_dim": 16}})
+
+
+@pytest.fixture(scope="module")
+def shards(tmp_path_factory: pytest.TempPathFactory) -> str:
+    root = tmp_path_factory.mktemp("pretrain")
+    write_sample(root / "raw" / "train", 10, seed=3, progress=False)
+    items = discover(root / "raw" / "train")["train"]
+    convert_split(items, root / "shards", "train", ConvertConfig("argoverse2", shard_size=3, track_filter="all"),
+                  progress=False)
+    return str(root / "shards")
+
+
+def config(shards: str, out: Path, **changes: object) -> PretrainConfig:
+    base = dict(shards=[shards], out=str(out), model="tiny10", epochs=2, batch_size=4, lr=1e-3, workers=0,
+                checkpoint_every=3, log_every=1, device="cpu", seed=5)
+    base.update(changes)
+    return PretrainConfig(**base)  # type: ignore[arg-type]
+
+
+def model_state(run: Path) -> dict[str, torch.Tensor]:
+    return load_checkpoint(run)["model"]
+
+
+def test_run_folder_metrics_and_schedules(shards: str, tmp_path: Path) -> None:
+    summary = pretrain(config(shards, tmp_path / "run"), progress=False)
+    run = tmp_path / "run"
+    # 10 scenarios, batch 4 -> 3 steps per epoch, 2 epochs
+    assert summary["steps"] == summary["total_steps"] == 6 and summary["finished"]
+    assert summary["scenarios"] == 20
+    stored = json.loads((run / "config.json").read_text())
+    assert stored["model"] == "tiny10" and stored["total_steps"] == 6 and stored["history_steps"] == 10
+    env = json.loads((run / "environment.json").read_text())
+    assert env["torch"] == torch.__version__
+    with (run / "metrics.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    assert [int(r["step"]) for r in rows] == [1, 2, 3, 4, 5, 6]
+    momentum = [float(r["momentum"]) for r in rows]
+    assert momentum == sorted(momentum) and momentum[-1] == pytest.approx(1.0) and momentum[0] > 0.996
+    lrs = [float(r["lr"]) for r in rows]
+    assert max(lrs) == pytest.approx(1e-3, rel=1e-6) and lrs[-1] < lrs[1]  # warm-up then cosine decay
+    for r in rows:
+        assert float(r["loss"]) == pytest.approx(float(r["tcl"]) + float(r["trl"]), rel=1e-4)
+    names = sorted(p.name for p in (run / "checkpoints").iterdir())
+    assert names == ["last.pt", "step-000003.pt", "step-000006.pt"]
+    state = torch.load(run / "checkpoints" / "last.pt", weights_only=True)  # plain state dicts only
+    assert state["step"] == 6 and state["stream"]["epoch"] == 1
+
+
+def test_resume_continues_exactly_with_workers(shards: str, tmp_path: Path) -> None:
+    straight = tmp_path / "straight"
+    pretrain(config(shards, straight), progress=False)
+    # stop mid-epoch (step 2 of epoch 0, 8 of 10 scenarios consumed), continue with DataLoader workers
+    split = tmp_path / "split"
+    first = pretrain(config(shards, split), stop_after_steps=2, progress=False)
+    assert first["steps"] == 2 and not first["finished"]
+    assert load_checkpoint(split)["stream"] == {"epoch": 0, "consumed": 8, "seed": 5, "world_size": 1}
+    resumed = dict(config(shards, split).__dict__, workers=2)
+    second = pretrain(PretrainConfig(**resumed), resume=split, progress=False)
+    assert second["steps"] == 6 and second["finished"]
+    a, b = model_state(straight), model_state(split)
+    assert a.keys() == b.keys()
+    for name in a:
+        assert torch.allclose(a[name], b[name], atol=1e-6), name
+    with (split / "metrics.csv").open() as f:
+        assert [int(r["step"]) for r in csv.DictReader(f)] == [1, 2, 3, 4, 5, 6]
+
+
+def test_cli_pretrain_then_export_encoder(shards: str, tmp_path: Path) -> None:
+    runner = CliRunner()
+    run = tmp_path / "cli-run"
+    result = runner.invoke(app, ["pretrain", "--shards", shards, "--out", str(run), "--model", "tiny10",
+                                 "--max-steps", "2", "--batch-size", "4", "--workers", "0", "--device", "cpu",
+                                 "--no-progress", "--no-tcl"])
+    assert result.exit_code == 0, result.output
+    assert json.loads((run / "config.json").read_text())["tcl"] is False
+    again = runner.invoke(app, ["pretrain", "--shards", shards, "--out", str(run), "--model", "tiny10"])
+    assert again.exit_code != 0 and "already holds a run" in again.output
+    out = tmp_path / "encoder.pt"
+    result = runner.invoke(app, ["export-encoder", str(run), "--out", str(out)])
+    assert result.exit_code == 0, result.output
+    payload = read_encoder(out)
+    assert payload["model"] == "tiny10" and payload["branch"] == "momentum"
+    checkpoint = load_checkpoint(run)["model"]
+    for key, value in payload["state_dict"].items():
+        assert torch.equal(value, checkpoint[f"momentum_backbone.{key}"]), key
+    fresh = TinyBackbone(history_steps=10, embed_dim=16)
+    report = load_encoder(fresh, out)
+    assert report.loaded == sorted(payload["state_dict"]) and report.unexpected == []
+    assert report.missing == ["decoder.bias", "decoder.weight"]  # trained fresh in fine-tuning
+    assert torch.equal(fresh.encoder[0].weight, payload["state_dict"]["encoder.0.weight"])
+    wrong = TinyBackbone(history_steps=12, embed_dim=16)
+    with pytest.raises(ValueError, match="does not fit"):
+        load_encoder(wrong, out)
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _ddp_rank(rank: int, world: int, port: int, shards: str, out: str) -> None:
+    os.environ.update(RANK=str(rank), LOCAL_RANK=str(rank), WORLD_SIZE=str(world), MASTER_ADDR="127.0.0.1",
+                      MASTER_PORT=str(port))
+    torch.set_num_threads(1)
+    register("tiny", TinyBackbone, {"tiny10": {"history_steps": 10, "embed_dim": 16}})
+    summary = pretrain(config(shards, Path(out), epochs=1, batch_size=2), progress=False)
+    Path(out, f"rank{rank}.json").write_text(json.dumps(summary))
+
+
+def test_ddp_two_processes_agree_and_finish(shards: str, tmp_path: Path) -> None:
+    out = tmp_path / "ddp"
+    mp.spawn(_ddp_rank, args=(2, _free_port(), shards, str(out)), nprocs=2, join=True)
+    ranks = [json.loads((out / f"rank{r}.json").read_text()) for r in range(2)]
+    # 10 scenarios over 2 ranks: 5 each, batch 2 -> 3 steps on both ranks
+    assert [r["steps"] for r in ranks] == [3, 3] and [r["scenarios"] for r in ranks] == [5, 5]
+    assert ranks[0]["world_size"] == 2
+    assert load_checkpoint(out)["step"] == 3
+
+
+def test_show_reconstruction_png_and_frame_roundtrip(shards: str, tmp_path: Path) -> None:
+    import numpy as np
+    from smartpretrain.schema.shards import iter_scenarios
+    from smartpretrain.train.show_reconstruction import to_scene_frame
+    from smartpretrain.train.views import agent_frame_targets
+
+    rng = np.random.default_rng(0)
+    xy, origin, heading = rng.normal(size=(4, 7, 2)) * 20, rng.normal(size=(4, 2)) * 5, rng.uniform(-3, 3, 4)
+    local = agent_frame_targets(origin, heading, xy).astype(np.float64)
+    assert np.allclose(to_scene_frame(local, origin, heading), xy, atol=1e-4)
+
+    run = tmp_path / "run"
+    pretrain(config(shards, run, epochs=1), progress=False)
+    scenario_id = next(iter(iter_scenarios(Path(shards)))).scenario.scenario_id
+    out = tmp_path / "recon.png"
+    result = CliRunner().invoke(app, ["show-reconstruction", str(run), "--scenario", scenario_id, "--out", str(out)])
+    assert result.exit_code == 0, result.output
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and out.stat().st_size > 10_000
+    assert "mean reconstruction error" in result.output
+    missing = CliRunner().invoke(app, ["show-reconstruction", str(run), "--scenario", "nope", "--out", str(out)])
+    assert missing.exit_code != 0 and "is not in" in str(missing.exception)

@@ -1,0 +1,120 @@
+"""`sp-train`: pre-train a backbone with SmartPretrain, export its encoder (fine-tuning and evaluation follow)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated
+
+import numpy as np
+import typer
+
+app = typer.Typer(help=__doc__, no_args_is_help=True, add_completion=False)
+
+Shards = Annotated[list[str], typer.Option(
+    "--shards", help="Shard set: a folder (searched for manifest.json), a manifest path or an http(s)/s3/gs URL. "
+    "Repeat to mix several sets (all shuffled together).")]
+
+
+@app.command()
+def pretrain(
+    shards: Shards = None,
+    out: Annotated[Path, typer.Option(help="Run folder (config, environment, metrics.csv, checkpoints).")] = Path(
+        "runs/pretrain"),
+    model: Annotated[str, typer.Option(help="Backbone preset, e.g. hivt64, hivt128.")] = "hivt64",
+    history_steps: Annotated[int | None, typer.Option(
+        help="Window length H in steps (default: the model preset's, HiVT 20).")] = None,
+    weight: Annotated[list[float] | None, typer.Option(
+        help="One weight per --shards (share of each epoch's samples); default: mix by size.")] = None,
+    epochs: Annotated[int, typer.Option(help="Epochs over the mixed shards (the paper: 128).")] = 128,
+    max_steps: Annotated[int | None, typer.Option(help="Cap the run at this many steps (schedules span it).")] = None,
+    batch_size: Annotated[int, typer.Option(help="Scenarios per step per process.")] = 32,
+    lr: Annotated[float, typer.Option(help="AdamW peak learning rate.")] = 5e-4,
+    weight_decay: Annotated[float, typer.Option(help="AdamW weight decay (not on norms, biases, embeddings).")] = 1e-4,
+    warmup_steps: Annotated[int | None, typer.Option(help="Linear warm-up steps (default 5% of the run).")] = None,
+    tau: Annotated[float, typer.Option(help="TCL temperature (0.07 as the official code).")] = 0.07,
+    lam: Annotated[float, typer.Option(help="Weight of the reconstruction loss: L = L_TCL + lam * L_TRL.")] = 1.0,
+    tcl: Annotated[bool, typer.Option("--tcl/--no-tcl", help="Contrastive loss (ablation: --no-tcl).")] = True,
+    trl: Annotated[bool, typer.Option("--trl/--no-trl", help="Trajectory reconstruction loss (--no-trl).")] = True,
+    recon_loss: Annotated[str, typer.Option(help="Reconstruction loss: l1 (paper) or smooth_l1.")] = "l1",
+    base_momentum: Annotated[float, typer.Option(help="EMA momentum at step 0 (cosine to 1.0).")] = 0.996,
+    unordered: Annotated[bool, typer.Option(help="Allow t' before t (default: t' later).")] = False,
+    seed: Annotated[int, typer.Option(help="Seed of the shard order, the window draws and the weights.")] = 0,
+    workers: Annotated[int, typer.Option(help="DataLoader worker processes per rank.")] = 2,
+    shuffle_buffer: Annotated[int, typer.Option(help="Samples shuffled together within the epoch order.")] = 64,
+    skip_corrupt: Annotated[bool, typer.Option(help="Skip and count corrupt samples.")] = False,
+    checkpoint_every: Annotated[int, typer.Option(help="Checkpoint every N steps (and at the end).")] = 500,
+    log_every: Annotated[int, typer.Option(help="Log a metrics row every N steps.")] = 10,
+    device: Annotated[str, typer.Option(help="auto (GPU if any), cpu or cuda.")] = "auto",
+    resume: Annotated[Path | None, typer.Option(
+        help="Continue a run: its folder (last checkpoint) or a checkpoint file. Its stored config is used; "
+        "other options are ignored.")] = None,
+    stop_after_steps: Annotated[int | None, typer.Option(
+        help="Leave after N steps with a checkpoint (schedules unchanged; --resume goes on).")] = None,
+    progress: Annotated[bool, typer.Option("--progress/--no-progress", help="tqdm progress bar.")] = True,
+) -> None:
+    """Pre-train a backbone on window pairs of the mixed shard sets with TCL + TRL (online and momentum branches).
+
+    Under torchrun (`torchrun --nproc-per-node 8 -m smartpretrain.train.cli pretrain ...`, or `make pretrain
+    GPUS=8`) every process is one DDP rank; --batch-size is per rank.
+    """
+    from .pretrain import PretrainConfig, config_from_run
+    from .pretrain import pretrain as run_pretrain
+
+    if resume is not None:
+        run_dir = resume if resume.is_dir() else resume.parent.parent
+        config = config_from_run(run_dir)
+    else:
+        if not shards:
+            raise typer.BadParameter("give at least one --shards", param_hint="--shards")
+        if recon_loss not in ("l1", "smooth_l1"):
+            raise typer.BadParameter("l1 or smooth_l1", param_hint="--recon-loss")
+        if weight and len(weight) != len(shards):
+            raise typer.BadParameter(f"{len(weight)} weights for {len(shards)} --shards", param_hint="--weight")
+        config = PretrainConfig(
+            shards=list(shards), out=str(out), model=model, history_steps=history_steps,
+            weights=list(weight) if weight else None, epochs=epochs, max_steps=max_steps, batch_size=batch_size,
+            lr=lr, weight_decay=weight_decay, warmup_steps=warmup_steps, tau=tau, lam=lam, tcl=tcl, trl=trl,
+            recon_loss=recon_loss, base_momentum=base_momentum, ordered=not unordered, seed=seed, workers=workers,
+            shuffle_buffer=shuffle_buffer, skip_corrupt=skip_corrupt, checkpoint_every=checkpoint_every,
+            log_every=log_every, device=device)
+        if (Path(config.out) / "config.json").exists():
+            raise typer.BadParameter(f"{config.out} already holds a run; use --resume {config.out} or another --out",
+                                     param_hint="--out")
+    summary = run_pretrain(config, resume=resume, stop_after_steps=stop_after_steps, progress=progress)
+    typer.echo(json.dumps(summary, indent=2))
+
+
+@app.command("export-encoder")
+def export_encoder(
+    run: Annotated[Path, typer.Argument(help="A pre-training run folder or one of its checkpoint files.")],
+    out: Annotated[Path, typer.Option(help="Where to write the encoder weights.")] = Path("encoder.pt"),
+    branch: Annotated[str, typer.Option(help="momentum (default, as the official code) or online.")] = "momentum",
+) -> None:
+    """Write the pre-trained encoder weights (a plain state dict + what model they belong to) for fine-tuning."""
+    from .export import export_encoder as do_export
+
+    path = do_export(run, out, branch)
+    typer.echo(f"wrote {path}")
+
+
+@app.command("show-reconstruction")
+def show_reconstruction(
+    run: Annotated[Path, typer.Argument(help="A pre-training run folder.")],
+    scenario: Annotated[str, typer.Option(help="Scenario id to draw.")],
+    out: Annotated[Path, typer.Option(help="PNG to write.")] = Path("reconstruction.png"),
+    shards: Annotated[list[str] | None, typer.Option(
+        "--shards", help="Where to find the scenario (default: the run's own shard sets).")] = None,
+) -> None:
+    """Draw window t, the true window t' and its reconstruction from window t (the run's epoch-0 pair)."""
+    from .pretrain import config_from_run
+    from .show_reconstruction import draw, find_scenario, reconstruction_pair
+
+    sources = list(shards) if shards else config_from_run(run).shards
+    pair, recon, truth = reconstruction_pair(run, find_scenario(sources, scenario))
+    error = float(np.linalg.norm(recon - truth, axis=-1).mean())
+    typer.echo(f"wrote {draw(pair, recon, out)} ({len(recon)} agents, mean reconstruction error {error:.2f} m)")
+
+
+if __name__ == "__main__":
+    app()

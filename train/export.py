@@ -1,0 +1,79 @@
+"""Pre-trained encoder weights out of a run, and into a fresh backbone for fine-tuning.
+
+The file is a plain dict (loads with `weights_only=True`): the model name and options it belongs to, which branch
+it came from, and the state dict of the weights `encode` uses. Loading reports missing and unexpected keys (a
+decoder is expected to be missing: fine-tuning trains it fresh) and refuses a shape mismatch with the names.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+from torch import nn
+
+from .backbones import Backbone
+from .run_folder import RunFolder, load_checkpoint
+
+ENCODER_FORMAT = "smartpretrain.encoder"
+
+
+def export_encoder(run: Path | str, out: Path | str, branch: str = "momentum") -> Path:
+    """Write `out` from a run folder (its last checkpoint) or a checkpoint file of a pre-training run."""
+    from .pretrain import config_from_run
+    from .ssl import SmartPretrain
+
+    if branch not in ("momentum", "online"):
+        raise ValueError(f"branch must be 'momentum' or 'online', got {branch!r}")
+    run = Path(run)
+    run_dir = run if run.is_dir() else run.parent.parent
+    config = config_from_run(run_dir)
+    state = load_checkpoint(run)
+    backbone = config.backbone()
+    model = SmartPretrain(backbone, tau=config.tau, lam=config.lam, use_tcl=config.tcl, use_trl=config.trl,
+                          recon_loss=config.recon_loss, base_momentum=config.base_momentum)  # type: ignore[arg-type]
+    model.load_state_dict(state["model"])
+    payload = {
+        "format": ENCODER_FORMAT, "model": config.model, "history_steps": backbone.history_steps,
+        "model_options": dict(config.model_options), "branch": branch, "step": int(state["step"]),
+        "run": str(RunFolder(run_dir).path), "state_dict": model.encoder_state_dict(branch),
+    }
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
+    torch.save(payload, tmp)
+    os.replace(tmp, out)
+    return out
+
+
+@dataclass
+class LoadReport:
+    loaded: list[str]
+    missing: list[str]  # backbone weights the file does not have (e.g. the decoder: trained fresh)
+    unexpected: list[str]  # weights in the file the backbone does not have
+
+
+def read_encoder(path: Path | str) -> dict:
+    payload = torch.load(Path(path), map_location="cpu", weights_only=True)
+    if not isinstance(payload, dict) or payload.get("format") != ENCODER_FORMAT:
+        raise ValueError(f"{path} is not a SmartPretrain encoder file (made by `sp-train export-encoder`)")
+    return payload
+
+
+def load_encoder(backbone: Backbone, path: Path | str) -> LoadReport:
+    """Initialise `backbone`'s encoder from `path`; a tensor whose shape differs is an error naming it."""
+    payload = read_encoder(path)
+    if not isinstance(backbone, nn.Module):
+        raise TypeError("load_encoder needs an nn.Module backbone")
+    weights: dict[str, torch.Tensor] = payload["state_dict"]
+    own = backbone.state_dict()
+    mismatched = [f"{k}: file {tuple(v.shape)} vs model {tuple(own[k].shape)}" for k, v in weights.items()
+                  if k in own and own[k].shape != v.shape]
+    if mismatched:
+        raise ValueError(f"{path} (model {payload['model']!r}, H={payload['history_steps']}) does not fit this "
+                         f"backbone: " + "; ".join(mismatched[:5]) + (" ..." if len(mismatched) > 5 else ""))
+    result = backbone.load_state_dict(weights, strict=False)
+    return LoadReport(loaded=sorted(k for k in weights if k in own), missing=sorted(result.missing_keys),
+                      unexpected=sorted(result.unexpected_keys))
