@@ -1,4 +1,4 @@
-"""`sp-train`: pre-train a backbone with SmartPretrain, export its encoder (fine-tuning and evaluation follow)."""
+"""`sp-train`: pre-train a backbone with SmartPretrain, export its encoder, fine-tune, evaluate, predict."""
 
 from __future__ import annotations
 
@@ -96,6 +96,100 @@ def export_encoder(
 
     path = do_export(run, out, branch)
     typer.echo(f"wrote {path}")
+
+
+@app.command()
+def finetune(
+    shards: Shards = None,
+    out: Annotated[Path, typer.Option(help="Run folder.")] = Path("runs/finetune"),
+    model: Annotated[str, typer.Option(help="Backbone preset (the encoder file's, when --init).")] = "hivt64",
+    init: Annotated[Path | None, typer.Option(
+        help="Encoder weights from `sp-train export-encoder`; without it the model trains from scratch.")] = None,
+    history_steps: Annotated[int | None, typer.Option(
+        help="History steps (default: the encoder file's, else the preset's).")] = None,
+    future_steps: Annotated[int | None, typer.Option(
+        help="Predicted steps (default: the data's steps after the current step: AV1 30, AV2 60, WOMD 80).")] = None,
+    epochs: Annotated[int, typer.Option(help="Epochs (HiVT's recipe: 64).")] = 64,
+    max_steps: Annotated[int | None, typer.Option(help="Cap the run at this many steps (schedules span it).")] = None,
+    batch_size: Annotated[int, typer.Option(help="Scenarios per step per process.")] = 32,
+    lr: Annotated[float, typer.Option(help="AdamW peak learning rate (HiVT: 5e-4).")] = 5e-4,
+    weight_decay: Annotated[float, typer.Option(help="AdamW weight decay (HiVT: 1e-4).")] = 1e-4,
+    warmup_steps: Annotated[int, typer.Option(help="Linear warm-up steps (HiVT: none).")] = 0,
+    seed: Annotated[int, typer.Option(help="Seed of the shard order and the initialisation.")] = 0,
+    workers: Annotated[int, typer.Option(help="DataLoader worker processes per rank.")] = 2,
+    skip_corrupt: Annotated[bool, typer.Option(help="Skip and count corrupt samples.")] = False,
+    checkpoint_every: Annotated[int, typer.Option(help="Checkpoint every N steps (and at the end).")] = 500,
+    log_every: Annotated[int, typer.Option(help="Log a metrics row every N steps.")] = 10,
+    device: Annotated[str, typer.Option(help="auto (GPU if any), cpu or cuda.")] = "auto",
+    resume: Annotated[Path | None, typer.Option(help="Continue a fine-tuning run (its folder).")] = None,
+    progress: Annotated[bool, typer.Option("--progress/--no-progress", help="tqdm progress bar.")] = True,
+) -> None:
+    """Fine-tune a backbone with its own supervised loss on downstream samples (or train it from scratch)."""
+    from .export import read_encoder
+    from .finetune import FinetuneConfig
+    from .finetune import config_from_run as finetune_config
+    from .finetune import finetune as run_finetune
+
+    if resume is not None:
+        config = finetune_config(resume)
+    else:
+        if not shards:
+            raise typer.BadParameter("give at least one --shards", param_hint="--shards")
+        if init is not None:
+            model = str(read_encoder(init)["model"])
+        config = FinetuneConfig(
+            shards=list(shards), out=str(out), model=model, init=str(init) if init else None,
+            history_steps=history_steps, future_steps=future_steps, epochs=epochs, max_steps=max_steps,
+            batch_size=batch_size, lr=lr, weight_decay=weight_decay, warmup_steps=warmup_steps, seed=seed,
+            workers=workers, skip_corrupt=skip_corrupt, checkpoint_every=checkpoint_every, log_every=log_every,
+            device=device)
+        if (Path(config.out) / "config.json").exists():
+            raise typer.BadParameter(f"{config.out} already holds a run; use --resume {config.out} or another --out",
+                                     param_hint="--out")
+    summary = run_finetune(config, resume=resume, progress=progress)
+    typer.echo(json.dumps(summary, indent=2))
+
+
+@app.command("eval")
+def eval_command(
+    run: Annotated[Path, typer.Argument(help="A fine-tuning run folder (its last checkpoint is evaluated).")],
+    shards: Shards = None,
+    out: Annotated[Path | None, typer.Option(help="Also write the results as JSON here.")] = None,
+    batch_size: Annotated[int, typer.Option(help="Scenarios per forward pass.")] = 32,
+    device: Annotated[str, typer.Option(help="cpu or cuda.")] = "cpu",
+    progress: Annotated[bool, typer.Option("--progress/--no-progress", help="tqdm progress bar.")] = True,
+) -> None:
+    """minADE, minFDE, MR (2 m) and brier-minFDE for K = 6 and K = 1 on each --shards set (best mode by endpoint)."""
+    from .evaluate import evaluate, format_table
+
+    if not shards:
+        raise typer.BadParameter("give at least one --shards", param_hint="--shards")
+    results = evaluate(run, list(shards), batch_size=batch_size, device=device, progress=progress)
+    if out is not None:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(results, indent=2) + "\n")
+    typer.echo(format_table(results))
+
+
+@app.command()
+def predict(
+    run: Annotated[Path, typer.Argument(help="A fine-tuning run folder.")],
+    shards: Shards = None,
+    out: Annotated[Path, typer.Option(help="Parquet of predictions (map frame).")] = Path("predictions.parquet"),
+    png_dir: Annotated[Path | None, typer.Option(help="Write PNGs of predictions vs ground truth here.")] = None,
+    scenario: Annotated[list[str] | None, typer.Option(help="Scenario ids to draw (repeatable).")] = None,
+    png_limit: Annotated[int, typer.Option(help="Without --scenario: draw the first N scenarios.")] = 4,
+    batch_size: Annotated[int, typer.Option(help="Scenarios per forward pass.")] = 32,
+    device: Annotated[str, typer.Option(help="cpu or cuda.")] = "cpu",
+) -> None:
+    """Predict the scored agents of every scenario: K modes with probabilities, to parquet (+ PNGs)."""
+    from .evaluate import predict as run_predict
+
+    if not shards:
+        raise typer.BadParameter("give at least one --shards", param_hint="--shards")
+    counts = run_predict(run, list(shards), out, batch_size=batch_size, device=device, png_dir=png_dir,
+                         scenario_ids=list(scenario or ()), png_limit=png_limit)
+    typer.echo(f"wrote {out}: {counts['agents']} agents, {counts['rows']} rows; {counts['pngs']} PNGs")
 
 
 @app.command("show-reconstruction")

@@ -15,10 +15,11 @@ from typing import Any
 import numpy as np
 import torch
 from smartpretrain.schema import Scenario
+from smartpretrain.schema.enums import TrackCategory
 from smartpretrain.train.backbones.base import AgentIndex, Prediction
 from torch import nn
 
-_PER_AGENT = ("features", "origin", "heading", "label", "label_valid")
+_PER_AGENT = ("features", "origin", "heading", "label", "label_valid", "scored")
 
 
 def _to_frame(xy: np.ndarray, origin: np.ndarray, heading: np.ndarray) -> np.ndarray:
@@ -26,6 +27,9 @@ def _to_frame(xy: np.ndarray, origin: np.ndarray, heading: np.ndarray) -> np.nda
     d = xy.astype(np.float64) - origin.astype(np.float64)[:, None, :]
     cos, sin = np.cos(heading)[:, None], np.sin(heading)[:, None]
     return np.stack([cos * d[..., 0] + sin * d[..., 1], -sin * d[..., 0] + cos * d[..., 1]], axis=-1)
+
+
+_SCORED = (int(TrackCategory.SCORED), int(TrackCategory.FOCAL))
 
 
 class TinyBackbone(nn.Module):
@@ -76,6 +80,7 @@ class TinyBackbone(nn.Module):
             "heading": torch.tensor(heading, dtype=torch.float32),
             "label": torch.tensor(label, dtype=torch.float32),
             "label_valid": torch.from_numpy(label_valid),
+            "scored": torch.from_numpy(scenario.is_focal[rows] | np.isin(scenario.category[rows], _SCORED)),
             "track_id": [scenario.track_id[i] for i in rows],
         }
 
@@ -113,6 +118,15 @@ class TinyBackbone(nn.Module):
         error = ((prediction.trajectories - batch["label"].unsqueeze(1)) ** 2 * mask).sum(dim=(-1, -2))
         best = error.min(dim=1).values  # winner-take-all over modes
         return best.sum() / batch["label_valid"].sum().clamp(min=1)
+
+    def forward(self, batch: dict[str, Any]) -> Prediction:
+        return self.decode(batch, self.encode(batch))
+
+    def scored(self, batch: dict[str, Any]) -> torch.Tensor:
+        return batch["scored"]
+
+    def targets(self, batch: dict[str, Any]) -> tuple[torch.Tensor, torch.Tensor]:
+        return batch["label"], batch["label_valid"]
 
     def has_labels(self, batch: dict[str, Any]) -> torch.Tensor:
         return batch["label_valid"].any(dim=1)

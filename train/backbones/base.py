@@ -83,8 +83,17 @@ class Backbone(Protocol):
     def loss(self, batch: Any, prediction: Prediction) -> torch.Tensor:
         """The model's own supervised objective on the batch's labels (scalar)."""
 
+    def forward(self, batch: Any) -> Prediction:
+        """`decode(batch, encode(batch))` (so a DDP wrapper sees the whole supervised forward)."""
+
     def has_labels(self, batch: Any) -> torch.Tensor:
-        """Bool [N]: agents with a label to score (downstream scored agents with a future)."""
+        """Bool [N]: agents the supervised loss trains on (the model's own recipe decides which)."""
+
+    def scored(self, batch: Any) -> torch.Tensor:
+        """Bool [N]: agents the benchmark scores (AV1 AGENT, AV2 focal/scored, WOMD tracks_to_predict)."""
+
+    def targets(self, batch: Any) -> tuple[torch.Tensor, torch.Tensor]:
+        """The future [N, F, 2] in each agent's frame (as `Prediction.trajectories`) and its validity [N, F]."""
 
     def encoder_state_dict(self) -> dict[str, torch.Tensor]:
         """The weights pre-training transfers (everything `encode` uses)."""

@@ -1,0 +1,196 @@
+"""Fine-tuning (or training from scratch): downstream samples → the backbone's own supervised loss and schedule.
+
+A downstream sample is a whole converted scenario with the dataset's own split into history and future (AV1
+20/30, AV2 50/60, WOMD 11/80): the backbone reads `history_steps` steps ending at the scenario's current step and
+predicts `future_steps` after it. The future length comes from the data (the first scenario of the shards), the
+history length from the pre-trained encoder when there is one (its temporal layers were built for it), else from
+the model preset. With `--init` the encoder starts from exported pre-trained weights (missing and unexpected keys
+are reported; a shape mismatch is an error); the decoder always starts fresh.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+from torch.utils.data import IterableDataset
+
+from ..schema import Scenario
+from .backbones import Backbone, build
+from .export import load_encoder, read_encoder
+from .launch import launch, shutdown
+from .loop import LoopSettings, SkippingCollate, run_loop
+from .pairs import SkippedScenario
+from .run_folder import RunFolder
+from .stream import ShardStream
+
+
+@dataclass
+class FinetuneConfig:
+    """Every option of a fine-tuning run (config.json). Defaults: HiVT's published recipe (64 epochs, AdamW
+    5e-4, weight decay 1e-4, cosine without warm-up)."""
+
+    shards: list[str]
+    out: str = "runs/finetune"
+    model: str = "hivt64"
+    init: str | None = None  # encoder file from `sp-train export-encoder`; None = from scratch
+    history_steps: int | None = None  # None: the encoder file's, else the preset's
+    future_steps: int | None = None  # None: from the data (native steps after the current step)
+    epochs: int = 64
+    max_steps: int | None = None
+    batch_size: int = 32
+    lr: float = 5e-4
+    weight_decay: float = 1e-4
+    warmup_steps: int | None = 0
+    seed: int = 0
+    workers: int = 2
+    shuffle_buffer: int = 64
+    skip_corrupt: bool = False
+    checkpoint_every: int = 500
+    log_every: int = 10
+    device: str = "auto"
+    model_options: dict[str, Any] = field(default_factory=dict)
+
+    def settings(self) -> LoopSettings:
+        return LoopSettings(epochs=self.epochs, max_steps=self.max_steps, batch_size=self.batch_size, lr=self.lr,
+                            weight_decay=self.weight_decay, warmup_steps=self.warmup_steps, workers=self.workers,
+                            checkpoint_every=self.checkpoint_every, log_every=self.log_every, seed=self.seed,
+                            name="finetune")
+
+
+def future_steps_of(scenario: Scenario) -> int:
+    """Native steps after the current step (AV1 30, AV2 60, WOMD 80; 0 for a test split)."""
+    return scenario.num_native_steps - scenario.current_step - 1
+
+
+def first_scenario(shards: list[str]) -> Scenario:
+    stream = ShardStream(shards, shuffle_buffer=1)
+    for scenario in stream:
+        return scenario
+    raise ValueError(f"{shards} hold no scenario")
+
+
+def resolve_horizons(config: FinetuneConfig) -> tuple[int | None, int]:
+    """(history_steps or None for the preset's, future_steps) of a run, from the options, encoder and data."""
+    history = config.history_steps
+    if history is None and config.init is not None:
+        history = int(read_encoder(config.init)["history_steps"])
+    future = config.future_steps
+    if future is None:
+        future = future_steps_of(first_scenario(config.shards))
+        if future < 1:
+            raise ValueError(f"{config.shards} have no future steps after the current step (a test split?): "
+                             f"give --future-steps or fine-tune on a split with labels")
+    return history, future
+
+
+def build_backbone(model: str, history_steps: int | None, future_steps: int, options: dict[str, Any]) -> Backbone:
+    kwargs = dict(options)
+    if history_steps is not None:
+        kwargs["history_steps"] = history_steps
+    kwargs["future_steps"] = future_steps
+    return build(model, **kwargs)
+
+
+class DownstreamSamples(IterableDataset):
+    """Scenarios of a ShardStream as they are (one item per scenario; test-split ones are marked skipped)."""
+
+    def __init__(self, stream: ShardStream) -> None:
+        self.stream = stream
+
+    def set_epoch(self, epoch: int) -> None:
+        self.stream.set_epoch(epoch)
+
+    def __iter__(self) -> Iterator[Scenario | SkippedScenario]:
+        for scenario in self.stream:
+            if future_steps_of(scenario) < 1:
+                yield SkippedScenario(scenario.scenario_id, "no future steps (no label)")
+            else:
+                yield scenario
+
+
+class FeaturizeCollate:
+    """Scenarios → the backbone's batch (featurized in the loader workers)."""
+
+    def __init__(self, backbone: Backbone) -> None:
+        self.backbone = backbone
+
+    def __call__(self, scenarios: list[Scenario]) -> Any:
+        return self.backbone.collate([self.backbone.featurize(s) for s in scenarios])
+
+
+class FinetuneObjective:
+    """The backbone's own supervised loss on its own prediction."""
+
+    def __init__(self, backbone: Backbone) -> None:
+        self.module = backbone
+
+    def move(self, batch: Any, device: torch.device) -> Any:
+        return self.module.to_device(batch, device)
+
+    def losses(self, model: nn.Module, batch: Any) -> dict[str, torch.Tensor]:
+        prediction = model(batch)
+        return {"loss": self.module.loss(batch, prediction),
+                "num_agents": self.module.has_labels(batch).sum()}
+
+    def after_step(self, step: int, total_steps: int) -> dict[str, float]:
+        return {}
+
+
+def finetune(config: FinetuneConfig, *, resume: str | Path | None = None, stop_after_steps: int | None = None,
+             progress: bool = True) -> dict[str, Any]:
+    """Run (or continue) fine-tuning; returns the run summary (with the encoder load report when --init)."""
+    layout = launch(config.device)
+    try:
+        torch.manual_seed(config.seed)
+        history, future = resolve_horizons(config)
+        backbone = build_backbone(config.model, history, future, config.model_options)
+        report = None
+        if config.init is not None and resume is None:
+            report = load_encoder(backbone, config.init)
+            if layout.is_main:
+                print(f"init from {config.init}: {len(report.loaded)} tensors loaded, {len(report.missing)} missing "
+                      f"(trained fresh), {len(report.unexpected)} unexpected")
+        stream = ShardStream(config.shards, seed=config.seed, shuffle_buffer=config.shuffle_buffer,
+                             skip_corrupt=config.skip_corrupt, batch_size=config.batch_size)
+        collate = SkippingCollate(FeaturizeCollate(backbone), lambda b: not bool(backbone.has_labels(b).any()))
+        stored = {**dataclasses.asdict(config), "history_steps": backbone.history_steps,
+                  "future_steps": backbone.future_steps}
+        if report is not None:
+            stored["init_report"] = dataclasses.asdict(report)
+        summary = run_loop(FinetuneObjective(backbone), stream, DownstreamSamples(stream), collate,
+                           config.settings(), RunFolder(config.out), layout, config=stored, resume=resume,
+                           stop_after_steps=stop_after_steps, progress=progress,
+                           checkpoint_extra={"model_name": config.model})
+        if report is not None:
+            summary["init"] = {"loaded": len(report.loaded), "missing": report.missing,
+                               "unexpected": report.unexpected}
+        return summary
+    finally:
+        shutdown(layout)
+
+
+def config_from_run(run: str | Path) -> FinetuneConfig:
+    stored = RunFolder(run).read_config()
+    names = {f.name for f in dataclasses.fields(FinetuneConfig)}
+    return FinetuneConfig(**{k: v for k, v in stored.items() if k in names})
+
+
+def backbone_from_run(run: str | Path) -> Backbone:
+    """The fine-tuned backbone of a run folder (its last checkpoint), in eval mode, on the CPU."""
+    from .run_folder import load_checkpoint
+
+    stored = RunFolder(run).read_config()
+    if stored.get("command") != "finetune":
+        raise ValueError(f"{run} is a {stored.get('command')!r} run; evaluate a fine-tuning run "
+                         f"(`sp-train finetune`)")
+    backbone = build_backbone(stored["model"], stored["history_steps"], stored["future_steps"],
+                              stored.get("model_options", {}))
+    backbone.load_state_dict(load_checkpoint(run)["model"])  # type: ignore[attr-defined]
+    backbone.eval()  # type: ignore[attr-defined]
+    return backbone
