@@ -54,6 +54,24 @@ print(json.dumps({"seconds": time.perf_counter() - t0, "manifest": result.manife
 """
 
 
+_PRELOAD_CHILD = """
+import sys, time
+from pathlib import Path
+from smartpretrain.convert.argoverse1.city_map import preload_city_maps
+t0 = time.perf_counter()
+preload_city_maps(Path(sys.argv[1]))
+print(time.perf_counter() - t0)
+"""
+
+
+def preload_seconds(map_dir: Path) -> float:
+    """`preload_city_maps` (the parent's parse before a multi-worker run: cities in parallel) in a fresh process
+    without polars, as `sp-convert` runs it."""
+    done = subprocess.run([sys.executable, "-c", _PRELOAD_CHILD, str(map_dir)], capture_output=True, text=True,
+                          check=True)
+    return float(done.stdout.strip().splitlines()[-1])
+
+
 def full_convert(items: list[str], out_dir: Path, config, workers: int) -> tuple[float, dict]:  # noqa: ANN001
     """convert_split timed in a fresh process, as `sp-convert` runs it: the parent never loads polars, so workers
     fork and inherit the city maps the parent parsed once (workers=1 parses them in-process, also once)."""
@@ -133,6 +151,7 @@ def main(argv: list[str] | None = None) -> int:
 
         throughput, manifests = {}, {}
         parse_s = results[0]["map_parse_s"]
+        preload_s = median([preload_seconds(tmp / "gen" / "maps") for _ in range(args.repeats)])
         for workers in (1, 2):
             times = []
             for _ in range(args.repeats):
@@ -158,13 +177,17 @@ def main(argv: list[str] | None = None) -> int:
     print(table(["set", "N", "csv read ms", "read_scenario ms", "encode ms", "conversion ms", "vs csv read",
                  "map parse s (once)"], rows, "Per sequence (median of repeats)"))
     print()
-    # The maps are parsed once per run (in the parent, inherited by forked workers): a serial cost that a full
-    # split (205k sequences) spreads thin. Also show the rate without it.
-    steady = {w: len(items) / max(len(items) / throughput[w] - parse_s, 1e-9) for w in (1, 2)}
+    # The maps are parsed once per run: in-process, city after city, with 1 worker; in the parent, cities in
+    # parallel, before the workers fork (they inherit them) with 2. A cost that a full split (205k sequences)
+    # spreads thin. Also show the rate without it.
+    map_s = {1: parse_s, 2: preload_s}
+    steady = {w: len(items) / max(len(items) / throughput[w] - map_s[w], 1e-9) for w in (1, 2)}
     print(table(["convert_split", "sequences/s (wall)", "vs 1 worker", "without the map parse", "vs 1 worker"],
                 [[f"workers={w}", f"{throughput[w]:.1f}", f"{throughput[w] / throughput[1]:.2f}x",
                   f"{steady[w]:.1f}", f"{steady[w] / steady[1]:.2f}x"] for w in (1, 2)],
-                f"Throughput, generated set (each run parses the city maps once: {parse_s:.2f} s)"))
+                f"Throughput, generated set (each run parses the city maps once: {parse_s:.2f} s in turn with 1 "
+                f"worker, {preload_s:.2f} s in parallel before 2 workers fork)"))
+    figures["map_parse_s"] = {"serial": parse_s, "parallel_preload": preload_s}
     figures["steady_workers2_vs_workers1"] = steady[2] / steady[1]
     shard = {k: sum(s["bytes"] for s in m["shards"]) for k, m in (("complete", manifests[1]), ("all", manifest_all))}
     print()

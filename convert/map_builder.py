@@ -33,7 +33,10 @@ class MapBuilder:
         self._attrs: dict[str, list[np.ndarray]] = {name: [] for name in _ATTRS}
         self._size = 0
         self._edges: list[np.ndarray] = []
+        # (src, target source id, relation): single links as tuples (cheap to append), flushed into the blocks
+        # whenever a block is added, so the order of all calls is kept.
         self._external: list[tuple[int, int, int]] = []
+        self._external_blocks: list[np.ndarray] = []
 
     def __len__(self) -> int:
         return self._size
@@ -70,9 +73,28 @@ class MapBuilder:
         block = np.stack([src.ravel(), dst.ravel(), np.full(src.size, int(relation))], axis=1)
         self._edges.append(block)
 
+    def link_typed(self, src: np.ndarray, relation: np.ndarray, dst: np.ndarray) -> None:
+        """Edges src -> dst whose relation differs per edge (equal-length arrays), kept in this order."""
+        src, relation, dst = np.broadcast_arrays(np.asarray(src, dtype=np.int64), np.asarray(relation, np.int64),
+                                                 np.asarray(dst, dtype=np.int64))
+        self._edges.append(np.stack([src.ravel(), dst.ravel(), relation.ravel()], axis=1))
+
     def link_external(self, src: int, relation: EdgeType, target_source_id: int) -> None:
         """A link to a map element outside this scenario's map: kept by source id, since no index exists."""
         self._external.append((src, int(target_source_id), int(relation)))
+
+    def link_external_many(self, src: np.ndarray, relation: np.ndarray, target_source_id: np.ndarray) -> None:
+        """`link_external` for equal-length arrays (relations may differ per link), in their order."""
+        src, relation, target = np.broadcast_arrays(np.asarray(src, dtype=np.int64), np.asarray(relation, np.int64),
+                                                    np.asarray(target_source_id, dtype=np.int64))
+        if src.size:
+            self._flush_external()
+            self._external_blocks.append(np.stack([src.ravel(), target.ravel(), relation.ravel()], axis=1))
+
+    def _flush_external(self) -> None:
+        if self._external:
+            self._external_blocks.append(np.asarray(self._external, dtype=np.int64).reshape(-1, 3))
+            self._external = []
 
     def build(self, origin: np.ndarray, spacing: float, tolerance: float) -> dict[str, np.ndarray]:
         counts = np.concatenate(self._counts) if self._counts else np.zeros(0, dtype=np.int64)
@@ -89,7 +111,9 @@ class MapBuilder:
         edges = np.concatenate(self._edges) if self._edges else np.zeros((0, 3), dtype=np.int64)
         out["edge_index"] = edges[:, :2].astype(np.int32)
         out["edge_type"] = edges[:, 2].astype(np.uint8)
-        external = np.asarray(self._external, dtype=np.int64).reshape(-1, 3)
+        self._flush_external()
+        blocks = self._external_blocks
+        external = np.concatenate(blocks) if blocks else np.zeros((0, 3), dtype=np.int64)
         out["external_edge_src"] = external[:, 0].astype(np.int32)
         out["external_edge_target_id"] = external[:, 1]
         out["external_edge_type"] = external[:, 2].astype(np.uint8)

@@ -152,19 +152,23 @@ def finetune(
 
 @app.command("eval")
 def eval_command(
-    run: Annotated[Path, typer.Argument(help="A fine-tuning run folder (its last checkpoint is evaluated).")],
+    runs: Annotated[list[Path], typer.Argument(help="Fine-tuning run folder(s); each one's last checkpoint.")],
     shards: Shards = None,
     out: Annotated[Path | None, typer.Option(help="Also write the results as JSON here.")] = None,
     batch_size: Annotated[int, typer.Option(help="Scenarios per forward pass.")] = 32,
     device: Annotated[str, typer.Option(help="cpu or cuda.")] = "cpu",
     progress: Annotated[bool, typer.Option("--progress/--no-progress", help="tqdm progress bar.")] = True,
 ) -> None:
-    """minADE, minFDE, MR (2 m) and brier-minFDE for K = 6 and K = 1 on each --shards set (best mode by endpoint)."""
+    """minADE, minFDE, MR (2 m) and brier-minFDE for K = 6 and K = 1 on each --shards set (best mode by endpoint).
+
+    Several runs give one comparison table (e.g. pre-trained vs from scratch).
+    """
     from .evaluate import evaluate, format_table
 
     if not shards:
         raise typer.BadParameter("give at least one --shards", param_hint="--shards")
-    results = evaluate(run, list(shards), batch_size=batch_size, device=device, progress=progress)
+    results = {str(run): evaluate(run, list(shards), batch_size=batch_size, device=device, progress=progress)
+               for run in runs}
     if out is not None:
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(json.dumps(results, indent=2) + "\n")

@@ -65,15 +65,17 @@ def evaluate(run: Path | str, shards: list[str], *, batch_size: int = 32, device
     return results
 
 
-def format_table(results: dict[str, dict[str, float]]) -> str:
-    """A Markdown table: one row per shard set and K."""
-    lines = ["| shards | K | minADE | minFDE | MR | brier-minFDE | agents |", "|---|---|---|---|---|---|---|"]
-    for source, values in results.items():
-        for k in (6, 1):
-            if f"minADE@{k}" not in values:
-                continue
-            lines.append(f"| {source} | {k} | {values[f'minADE@{k}']:.3f} | {values[f'minFDE@{k}']:.3f} | "
-                         f"{values[f'MR@{k}']:.3f} | {values[f'brier-minFDE@{k}']:.3f} | {values['agents']} |")
+def format_table(results: dict[str, dict[str, dict[str, float]]]) -> str:
+    """A Markdown table of {run: {shard set: metrics}}: one row per run, shard set and K."""
+    lines = ["| run | shards | K | minADE | minFDE | MR | brier-minFDE | agents |",
+             "|---|---|---|---|---|---|---|---|"]
+    for run, per_set in results.items():
+        for source, values in per_set.items():
+            for k in (6, 1):
+                if f"minADE@{k}" not in values:
+                    continue
+                lines.append(f"| {run} | {source} | {k} | {values[f'minADE@{k}']:.3f} | {values[f'minFDE@{k}']:.3f} | "
+                             f"{values[f'MR@{k}']:.3f} | {values[f'brier-minFDE@{k}']:.3f} | {values['agents']} |")
     return "\n".join(lines)
 
 

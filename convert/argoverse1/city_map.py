@@ -22,9 +22,13 @@ sequences of the same two cities.
 from __future__ import annotations
 
 import hashlib
+import io
 import math
+import multiprocessing
+import re
+import sys
 import xml.etree.ElementTree as ET
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
 
 import numpy as np
@@ -35,6 +39,7 @@ MAP_GLOB = "pruned_argoverse_*_vector_map.xml"
 GRID_CELL_M = 64.0  # lane segments are ~10-60 m: each lands in 1-4 cells, a 100 m query touches ~25 cells
 _LINK_TAGS = {"predecessor": EdgeType.PREDECESSOR, "successor": EdgeType.SUCCESSOR,
               "l_neighbor_id": EdgeType.LEFT_NEIGHBOR, "r_neighbor_id": EdgeType.RIGHT_NEIGHBOR}
+_LINK_TAGS_B = {k.encode(): int(v) for k, v in _LINK_TAGS.items()}
 _TURNS = {"NONE": TurnDirection.NONE, "LEFT": TurnDirection.LEFT, "RIGHT": TurnDirection.RIGHT}
 
 
@@ -210,8 +215,120 @@ def _lane_ref(value: str | None) -> int | None:
     return int(value)
 
 
+# The fast path reads exactly the layout argoverse-api (and our writer) emits, attribute order included. Anything
+# else in a file (another attribute order, comments, entities, single quotes, a malformed element) makes the
+# element counts disagree and the file is read by the streaming XML parser instead, so the result never depends
+# on which path read it; the tests check both paths agree.
+_NODE_RE = re.compile(rb'<node id="(-?\d+)" x="([-+.0-9eE]+)" y="([-+.0-9eE]+)"(?: height="[^"<>&]*")?\s*/>')
+_WAY_RE = re.compile(rb'<way lane_id="(-?\d+)">(.*?)</way>', re.DOTALL)
+_ND_RE = re.compile(rb'<nd ref="(-?\d+)"\s*/>')
+_TAG_RE = re.compile(rb'<tag k="([^"<>&]*)" v="([^"<>&]*)"\s*/>')
+_DECL_RE = re.compile(rb'\s*<\?xml[^<>]*\?>')
+_ROOT = (b"<ArgoverseVectorMap>", b"</ArgoverseVectorMap>")
+
+
 def parse_city_map(path: Path, city: str = "") -> CityMap:
-    """Stream-parse one city map file; raises MapFormatError naming the file for anything malformed."""
+    """Parse one city map file; raises MapFormatError naming the file for anything malformed.
+
+    Why two parsers: ElementTree costs ~1 s per 10 MB of map (one Python object per element), and the parse is
+    serial work before the workers start. The regex reader takes whole-file passes in C and turns the numbers
+    into arrays with numpy; files it does not recognise, malformed ones included, go to the streaming parser,
+    which also words the errors.
+    """
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise MapFormatError(f"{path}: cannot read: {exc}") from exc
+    fields = _parse_fast(data)
+    if fields is None:
+        return parse_city_map_streaming(path, city)
+    return _assemble(path, city, *fields)
+
+
+def _last_per_lane(lane_of: np.ndarray, mask: np.ndarray, values: np.ndarray, num_lanes: int
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """(lanes that have the tag, its last value in each): the streaming parser's dict keeps the last one too."""
+    index = np.flatnonzero(mask)
+    lanes = lane_of[index]
+    last = np.ones(len(index), dtype=bool)
+    last[:-1] = lanes[1:] != lanes[:-1]
+    return lanes[last], values[index[last]]
+
+
+def _tag_values(lanes: np.ndarray, values: np.ndarray, num_lanes: int, default: object, convert) -> list:  # noqa: ANN001
+    """Per lane: convert(value) of its tag, `default` for lanes without one (each distinct value converted once)."""
+    out = [default] * num_lanes
+    if len(values):
+        distinct, inverse = np.unique(values, return_inverse=True)
+        converted = [convert(v) for v in distinct.tolist()]
+        for lane, k in zip(lanes.tolist(), inverse.tolist()):
+            out[lane] = converted[k]
+    return out
+
+
+def _parse_fast(data: bytes) -> tuple | None:
+    """The `_assemble` arguments of a file in the writer's exact layout, or None for anything else.
+
+    Whole-file regex passes (C loops), C-level int/float over the captured bytes, numpy for the tags; per lane
+    only three byte counts, which check that every '<' of the file is a recognised, well-formed element.
+    """
+    decl = _DECL_RE.match(data)
+    body_start = decl.end() if decl else 0
+    head = data[body_start:body_start + 64].lstrip()
+    if not head.startswith(_ROOT[0]) or not data.rstrip().endswith(_ROOT[1]) or b"&" in data:
+        return None
+    ways = _WAY_RE.findall(data)
+    num_lanes = len(ways)
+    counts = [body.count(b"<nd ") for _, body in ways]
+    tag_counts = [body.count(b"<tag ") for _, body in ways]
+    inner = sum(body.count(b"<") for _, body in ways)
+    nodes = _NODE_RE.findall(data)
+    refs = _ND_RE.findall(data)
+    tags = _TAG_RE.findall(data)
+    # Every '<' is a recognised element: nodes outside the ways, only nd and tag inside them, each well-formed.
+    if (num_lanes and min(counts) == 0) or inner != sum(counts) + sum(tag_counts) or len(refs) != sum(counts) \
+            or len(tags) != sum(tag_counts) or data.count(b"<") != len(nodes) + 2 * num_lanes + inner + 2 + (
+            decl is not None):
+        return None  # (a lane without nodes included: the streaming parser words that error)
+    tag_lane = np.repeat(np.arange(num_lanes), tag_counts)
+    try:  # int() and float() of the bytes: the streaming parser's own conversions
+        if nodes:
+            ids_b, xs_b, ys_b = zip(*nodes)
+            node_xy = np.empty((len(nodes), 2))
+            node_xy[:, 0] = list(map(float, xs_b))
+            node_xy[:, 1] = list(map(float, ys_b))
+            node_ids = np.array(list(map(int, ids_b)), dtype=np.int64)
+        else:
+            node_ids, node_xy = np.zeros(0, dtype=np.int64), np.zeros((0, 2))
+        ref = np.array(list(map(int, refs)), dtype=np.int64)
+        lane_ids = np.array([int(lane) for lane, _ in ways], dtype=np.int64)
+        tag_table = np.array(tags, dtype=bytes).reshape(-1, 2)
+        keys, values = tag_table[:, 0], tag_table[:, 1]
+        link_type = np.full(len(keys), -1, dtype=np.int64)
+        for key, relation in _LINK_TAGS_B.items():
+            link_type[keys == key] = relation
+        is_link = np.flatnonzero(link_type >= 0)
+        targets = [_lane_ref(v.decode()) for v in values[is_link].tolist()]
+    except (ValueError, UnicodeDecodeError, OverflowError):
+        return None
+    named = np.array([t is not None for t in targets], dtype=bool)
+    link_index = is_link[named]
+    link_target = [t for t in targets if t is not None]
+    is_true = lambda v: v.strip().lower() == b"true"  # noqa: E731
+    inter = _tag_values(*_last_per_lane(tag_lane, keys == b"is_intersection", values, num_lanes), num_lanes,
+                        False, is_true)
+    control = _tag_values(*_last_per_lane(tag_lane, keys == b"has_traffic_control", values, num_lanes), num_lanes,
+                          False, is_true)
+    turn = _tag_values(*_last_per_lane(tag_lane, keys == b"turn_direction", values, num_lanes), num_lanes,
+                       int(TurnDirection.NONE),
+                       lambda v: int(_TURNS.get(v.decode().strip().upper(), TurnDirection.UNKNOWN)))
+    return (node_ids, node_xy, lane_ids, ref, counts, inter, turn, control, tag_lane[link_index],
+            link_type[link_index], link_target)
+
+
+def parse_city_map_streaming(path: Path, city: str = "") -> CityMap:
+    """Stream-parse one city map file with ElementTree (any valid XML layout); errors name the file."""
     path = Path(path)
     node_ids: list[int] = []
     node_xy: list[float] = []
@@ -359,8 +476,7 @@ def load_city_map(map_dir: Path, city: str) -> CityMap | None:
     path = city_map_path(map_dir, city)
     if path is None:
         return None
-    stat = path.stat()
-    key = (str(path.resolve()), stat.st_size, stat.st_mtime_ns)
+    key = _cache_key(path)
     cached = _CACHE.get(key)
     if cached is None:
         try:
@@ -373,12 +489,81 @@ def load_city_map(map_dir: Path, city: str) -> CityMap | None:
     return cached
 
 
+def _cache_key(path: Path) -> tuple[str, int, int]:
+    stat = path.stat()
+    return str(path.resolve()), stat.st_size, stat.st_mtime_ns
+
+
+def _map_to_bytes(city_map: CityMap) -> bytes:
+    """A parsed map as .npz bytes (arrays and scalars only, never pickle), to hand it from one process to another."""
+    grid = city_map.grid
+    arrays = {f.name: getattr(city_map, f.name) for f in fields(CityMap) if f.name not in ("city", "path", "grid")}
+    arrays |= {f"grid_{f.name}": np.asarray(getattr(grid, f.name)) for f in fields(LaneGrid)}
+    buffer = io.BytesIO()
+    np.savez(buffer, city=np.array(city_map.city), path=np.array(str(city_map.path)), **arrays)
+    return buffer.getvalue()
+
+
+def _map_from_bytes(data: bytes) -> CityMap:
+    with np.load(io.BytesIO(data), allow_pickle=False) as z:
+        grid = LaneGrid(float(z["grid_cell"]), float(z["grid_x0"]), float(z["grid_y0"]), int(z["grid_nx"]),
+                        int(z["grid_ny"]), z["grid_keys"], z["grid_lanes"])
+        arrays = {f.name: z[f.name] for f in fields(CityMap) if f.name not in ("city", "path", "grid")}
+        return CityMap(city=str(z["city"]), path=Path(str(z["path"])), grid=grid, **arrays)
+
+
+def _parse_in_child(path: Path, city: str, conn) -> None:  # noqa: ANN001 - a multiprocessing Connection
+    """Child side of `preload_city_maps`: parse one file and send it back (b"E" + message for a format error)."""
+    try:
+        conn.send_bytes(b"M" + _map_to_bytes(parse_city_map(path, city)))
+    except MapFormatError as exc:
+        conn.send_bytes(b"E" + str(exc).encode())
+    finally:
+        conn.close()
+
+
+def _city_of(path: Path) -> str:
+    return path.name.split("_")[2]  # pruned_argoverse_<CITY>_<id>_vector_map.xml
+
+
 def preload_city_maps(map_dir: Path) -> None:
-    """Fill the per-process cache with every city map in `map_dir` (errors are cached too and raised per scenario)."""
-    for path in sorted(Path(map_dir).glob(MAP_GLOB)):
-        city = path.name.split("_")[2]  # pruned_argoverse_<CITY>_<id>_vector_map.xml
+    """Fill the per-process cache with every city map in `map_dir` (errors are cached too and raised per scenario).
+
+    Called in the parent before the workers fork. The files are parsed in parallel, one forked process per city
+    beyond the first, because this parse is the serial part of a run that Amdahl's law charges to every worker
+    count. The forked parsers return their map as .npz bytes over a pipe. Where fork is unsafe (polars is loaded
+    here: its thread pool does not survive a fork) or unavailable, the files are parsed one after another.
+    """
+    paths = [p for p in sorted(Path(map_dir).glob(MAP_GLOB)) if _CACHE.get(_cache_key(p)) is None]
+    children = []
+    if len(paths) > 1 and "polars" not in sys.modules and "fork" in multiprocessing.get_all_start_methods():
+        context = multiprocessing.get_context("fork")
+        for path in paths[1:]:
+            receive, send = context.Pipe(duplex=False)
+            child = context.Process(target=_parse_in_child, args=(path, _city_of(path), send), daemon=True)
+            child.start()
+            send.close()
+            children.append((path, child, receive))
+        paths = paths[:1]
+    for path in paths:
         try:
-            load_city_map(map_dir, city)
+            load_city_map(map_dir, _city_of(path))
         except MapFormatError:
             pass
-
+    for path, child, receive in children:
+        try:
+            message = receive.recv_bytes()
+        except EOFError:  # the child died without an answer: parse here instead
+            message = b""
+        finally:
+            receive.close()
+            child.join()
+        if message[:1] == b"M":
+            _CACHE[_cache_key(path)] = _map_from_bytes(message[1:])
+        elif message[:1] == b"E":
+            _CACHE[_cache_key(path)] = MapFormatError(message[1:].decode())
+        else:
+            try:
+                load_city_map(map_dir, _city_of(path))
+            except MapFormatError:
+                pass

@@ -117,6 +117,7 @@ _POINT_BYTES = 29
 _POINT_DTYPE = np.dtype({"names": ["key", "len", "tx", "x", "ty", "y", "tz", "z"],
                          "formats": ["u1", "u1", "u1", "<f8", "u1", "<f8", "u1", "<f8"],
                          "offsets": [0, 1, 2, 3, 11, 12, 20, 21], "itemsize": _POINT_BYTES})
+_RAW_POINT = np.dtype((np.void, _POINT_BYTES))
 _STATE_BYTES = 61
 _STATE_TAGS = ((0, 0x1A), (1, 59), (2, 0x11), (11, 0x19), (20, 0x21), (29, 0x2D), (34, 0x35), (39, 0x3D),
                (44, 0x45), (49, 0x4D), (54, 0x55), (59, 0x58))
@@ -144,49 +145,87 @@ def _records(buf_np: np.ndarray, dtype: np.dtype) -> np.ndarray:
 # ------------------------------------------------------------------------------------------------------------
 
 
-def _fields(buf: bytes, start: int, end: int):  # noqa: ANN202 - a generator of tuples
-    """(field number, key position, value start, value end) of each field of the message buf[start:end]."""
+def _varint(buf: bytes, pos: int) -> tuple[int, int]:
+    """(value, position after it) of the varint at buf[pos]."""
+    value = shift = 0
+    while True:
+        byte = buf[pos]
+        pos += 1
+        value |= (byte & 0x7F) << shift
+        if byte < 0x80:
+            return value, pos
+        shift += 7
+
+
+def _fields(buf: bytes, start: int, end: int) -> list[tuple[int, int, int, int]]:
+    """(field number, key position, value start, value end) of each varint / length-delimited field of buf[start:end].
+
+    A list, and single-byte keys and lengths (nearly all of them) decoded inline: this walk runs ~2.6k times per
+    real scenario.
+    """
+    out = []
     pos = start
     while pos < end:
         key_pos = pos
-        key = shift = 0
-        while True:
-            byte = buf[pos]
-            pos += 1
-            key |= (byte & 0x7F) << shift
-            if byte < 0x80:
-                break
-            shift += 7
+        key = buf[pos]
+        pos += 1
+        if key >= 0x80:
+            key, pos = _varint(buf, key_pos)
         wire = key & 7
-        if wire == 0:
+        if wire == 2:
+            size = buf[pos]
+            pos += 1
+            if size >= 0x80:
+                size, pos = _varint(buf, pos - 1)
+            out.append((key >> 3, key_pos, pos, pos + size))
+            pos += size
+        elif wire == 0:
             while buf[pos] >= 0x80:
                 pos += 1
             pos += 1
-            yield key >> 3, key_pos, pos, pos
-        elif wire == 2:
-            size = shift = 0
-            while True:
-                byte = buf[pos]
-                pos += 1
-                size |= (byte & 0x7F) << shift
-                if byte < 0x80:
-                    break
-                shift += 7
-            yield key >> 3, key_pos, pos, pos + size
-            pos += size
+            out.append((key >> 3, key_pos, pos, pos))
         elif wire == 1:
             pos += 8
         elif wire == 5:
             pos += 4
         else:
             raise ValueError(f"wire type {wire}")
+    return out
 
 
 def _first(buf: bytes, start: int, end: int, number: int) -> int:
-    """Key position of the first field `number` in buf[start:end], or -1."""
-    for n, key_pos, _, _ in _fields(buf, start, end):
-        if n == number:
-            return key_pos
+    """Key position of the first varint / length-delimited field `number` in buf[start:end], or -1.
+
+    Stops there: the fields before a track's states or a feature's points are few and short.
+    """
+    pos = start
+    while pos < end:
+        key_pos = pos
+        key = buf[pos]
+        pos += 1
+        if key >= 0x80:
+            key, pos = _varint(buf, key_pos)
+        wire = key & 7
+        if wire == 2:
+            if key >> 3 == number:
+                return key_pos
+            size = buf[pos]
+            pos += 1
+            if size >= 0x80:
+                size, pos = _varint(buf, pos - 1)
+            pos += size
+        elif wire == 0:
+            if key >> 3 == number:
+                return key_pos
+            while buf[pos] >= 0x80:
+                pos += 1
+            pos += 1
+        elif wire == 1:
+            pos += 8
+        elif wire == 5:
+            pos += 4
+        else:
+            raise ValueError(f"wire type {wire}")
     return -1
 
 
@@ -195,7 +234,7 @@ def _locate(buf: bytes) -> tuple[list[tuple[int, int]], list[tuple[int, int, int
 
     -1 where not found; the lists follow the proto's order of tracks and map_features.
     """
-    track_pos: list[int] = []
+    track_pos: list[tuple[int, int]] = []
     feature_pos: list[tuple[int, int, int]] = []
     for number, _, start, end in _fields(buf, 0, len(buf)):
         if number == 2:
@@ -283,27 +322,83 @@ def _track_arrays(proto: scenario_pb2.Scenario, buf_np: np.ndarray, track_pos: l
 # ------------------------------------------------------------------------------------------------------------
 
 
-def _feature_points(proto: scenario_pb2.Scenario, buf: bytes, buf_np: np.ndarray,
-                    feature_pos: list[tuple[int, int, int]]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """World points [P,3] of every feature in order, points per feature, and each feature's oneof number."""
-    features = proto.map_features
-    kinds = np.array([_FEATURE_NUMBER.get(f.WhichOneof("feature_data"), 0) for f in features], dtype=np.int64)
-    counts = np.zeros(len(features), dtype=np.int64)
-    for i, (f, kind) in enumerate(zip(features, kinds.tolist())):
+def _lookup(table: np.ndarray, values: np.ndarray, fallback: int) -> np.ndarray:
+    """table[values] where a value indexes the table, `fallback` elsewhere (enum values newer than the table)."""
+    inside = (values >= 0) & (values < len(table))
+    return np.where(inside, table[np.where(inside, values, 0)], fallback).astype(np.uint8)
+
+
+_NO_LINKS = (0,) * 7
+
+
+def _scan_features(features) -> dict[str, list]:  # noqa: ANN001 - a protobuf repeated container
+    """Everything read per feature through the proto, in one pass into flat lists.
+
+    Kind, point count, id, type, speed limit, stop-sign position, and every link target with 7 counts per feature
+    (one per EdgeType, in EdgeType order, which is also the order links are listed in): the map is then built with
+    numpy. Building link tuples feature by feature was, measured, more than half of a real scenario's time.
+    """
+    kinds, counts, ids, sub_type, speed, targets, link_counts, stops = [], [], [], [], [], [], [], []
+    for i, f in enumerate(features):
+        kind = _FEATURE_NUMBER.get(f.WhichOneof("feature_data"), 0)
+        kinds.append(kind)
+        ids.append(f.id)
+        if kind == 3:
+            lane = f.lane
+            counts.append(len(lane.polyline))
+            sub_type.append(lane.type)
+            speed.append(lane.speed_limit_mph)
+            entry, exit_, left_n, right_n = lane.entry_lanes, lane.exit_lanes, lane.left_neighbors, lane.right_neighbors
+            left_b, right_b = lane.left_boundaries, lane.right_boundaries
+            targets.extend(entry)
+            targets.extend(exit_)
+            targets.extend([n.feature_id for n in left_n])
+            targets.extend([n.feature_id for n in right_n])
+            targets.extend([b.boundary_feature_id for b in left_b])
+            targets.extend([b.boundary_feature_id for b in right_b])
+            link_counts.extend((len(entry), len(exit_), len(left_n), len(right_n), len(left_b), len(right_b), 0))
+            continue
+        speed.append(0.0)
         if kind == 7:
-            counts[i] = 1 if f.stop_sign.HasField("position") else 0
+            stop = f.stop_sign
+            has_position = stop.HasField("position")
+            counts.append(1 if has_position else 0)
+            if has_position:
+                p = stop.position
+                stops.append((i, p.x, p.y, p.z))
+            sub_type.append(0)
+            lanes = stop.lane
+            targets.extend(lanes)
+            link_counts.extend((0, 0, 0, 0, 0, 0, len(lanes)))
+            continue
+        link_counts.extend(_NO_LINKS)
+        if kind == 4 or kind == 5:
+            message = f.road_line if kind == 4 else f.road_edge
+            counts.append(len(message.polyline))
+            sub_type.append(message.type)
         elif kind:
-            name, _, _, polygon = _FEATURES[kind]
-            message = getattr(f, name)
-            counts[i] = len(message.polygon if polygon else message.polyline)
-    fast = np.array([p[0] == k and p[1] >= 0 and k != 7 for p, k in zip(feature_pos, kinds.tolist())]
-                    if len(feature_pos) == len(features) else [False] * len(features), dtype=bool)
-    fast &= counts > 0
-    first = np.array([p[1] for p in feature_pos] if len(feature_pos) == len(features) else [-1] * len(features),
-                     dtype=np.int64)
-    ends = np.array([p[2] for p in feature_pos] if len(feature_pos) == len(features) else [-1] * len(features),
-                    dtype=np.int64)
-    fast &= first + _POINT_BYTES * counts <= ends
+            counts.append(len(getattr(f, _FEATURES[kind][0]).polygon))
+            sub_type.append(0)
+        else:
+            counts.append(0)
+            sub_type.append(0)
+    return {"kinds": kinds, "counts": counts, "ids": ids, "sub_type": sub_type, "speed": speed,
+            "targets": targets, "link_counts": link_counts, "stops": stops}
+
+
+def _feature_points(features, buf_np: np.ndarray, feature_pos: list[tuple[int, int, int]],  # noqa: ANN001
+                    kinds: np.ndarray, counts: np.ndarray, stops: list[tuple[int, float, float, float]]
+                    ) -> np.ndarray:
+    """World points [P,3] of every feature in order (`counts` each), decoded in bulk where the wire shape allows."""
+    n = len(kinds)
+    if len(feature_pos) == n and n:
+        pos = np.array(feature_pos, dtype=np.int64).reshape(n, 3)
+        fast = (pos[:, 0] == kinds) & (pos[:, 1] >= 0) & (kinds != 7) & (counts > 0)
+        first, ends = pos[:, 1], pos[:, 2]
+        fast &= first + _POINT_BYTES * counts <= ends
+    else:
+        fast = np.zeros(n, dtype=bool)
+        first = np.full(n, -1, dtype=np.int64)
     total = int(counts.sum())
     offsets = np.concatenate([[0], np.cumsum(counts)])
     points = np.zeros((total, 3), dtype=np.float64)
@@ -311,32 +406,31 @@ def _feature_points(proto: scenario_pb2.Scenario, buf: bytes, buf_np: np.ndarray
         fc = counts[fast]
         local = np.arange(int(fc.sum())) - np.repeat(np.cumsum(fc) - fc, fc)
         starts = np.repeat(first[fast], fc) + _POINT_BYTES * local
-        decoded = _records(buf_np, _POINT_DTYPE)[starts]
-        ok = (decoded["len"] == 27) & (decoded["tx"] == 0x09) & (decoded["ty"] == 0x11) & (decoded["tz"] == 0x19)
-        ok &= decoded["key"] == buf_np[np.repeat(first[fast], fc)]
+        raw = _records(buf_np, _RAW_POINT)[starts]  # a void gather: ~8x faster than one of the structured dtype
+        rows = raw.view(np.uint8).reshape(len(starts), _POINT_BYTES)
+        ok = (rows[:, 1] == 27) & (rows[:, 2] == 0x09) & (rows[:, 11] == 0x11) & (rows[:, 20] == 0x19)
+        ok &= rows[:, 0] == buf_np[np.repeat(first[fast], fc)]
         feature_ok = np.logical_and.reduceat(ok, np.cumsum(fc) - fc) if len(ok) else ok
-        xyz = np.stack([decoded["x"], decoded["y"], decoded["z"]], axis=1)
+        decoded = raw.view(_POINT_DTYPE)
         dest = np.repeat(offsets[:-1][fast], fc) + local
-        keep = np.repeat(feature_ok, fc)
-        points[dest[keep]] = xyz[keep]
-        fast[np.flatnonzero(fast)[~feature_ok]] = False
-    for i in np.flatnonzero(~fast & (counts > 0)).tolist():
-        f = features[i]
-        kind = int(kinds[i])
-        if kind == 7:
-            pts = [f.stop_sign.position]
-        else:
-            name, _, _, polygon = _FEATURES[kind]
-            message = getattr(f, name)
-            pts = message.polygon if polygon else message.polyline
+        if not feature_ok.all():
+            keep = np.repeat(feature_ok, fc)
+            decoded, dest = decoded[keep], dest[keep]
+            fast[np.flatnonzero(fast)[~feature_ok]] = False
+        points[dest] = np.stack([decoded["x"], decoded["y"], decoded["z"]], axis=1)
+    for i, x, y, z in stops:
+        points[offsets[i]] = (x, y, z)
+    for i in np.flatnonzero(~fast & (counts > 0) & (kinds != 7)).tolist():  # the general path: the proto objects
+        name, _, _, polygon = _FEATURES[int(kinds[i])]
+        message = getattr(features[i], name)
+        pts = message.polygon if polygon else message.polyline
         points[offsets[i]:offsets[i + 1]] = [(p.x, p.y, p.z) for p in pts]
-    return points, counts, kinds
+    return points
 
 
 def _pieces(points: np.ndarray, counts: np.ndarray, kinds: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Point index [P'] into `points`, points per polyline, feature of each polyline (gap splits, closed polygons)."""
-    types = np.array([_FEATURES[k][1] if k else 255 for k in kinds.tolist()], dtype=np.int64)
-    polygon = np.isin(kinds, (8, 9, 10))
+    polygon = (kinds >= 8) & (kinds <= 10)
     offsets = np.concatenate([[0], np.cumsum(counts)])
     starts, lasts = offsets[:-1], offsets[1:] - 1
     close = polygon & (counts >= 2)
@@ -345,119 +439,120 @@ def _pieces(points: np.ndarray, counts: np.ndarray, kinds: np.ndarray) -> tuple[
         close &= ~same
     out_counts = counts + close
     total = int(out_counts.sum())
-    local = np.arange(total) - np.repeat(np.cumsum(out_counts) - out_counts, out_counts)
-    index = np.repeat(starts, out_counts) + local
-    index[local == np.repeat(counts, out_counts)] = np.repeat(starts, out_counts)[local == np.repeat(counts,
-                                                                                                     out_counts)]
+    out_starts = np.cumsum(out_counts) - out_counts
     feature_of = np.repeat(np.arange(len(counts)), out_counts)
-    # Breaks: a gap inside a splittable feature ends a piece.
-    breaks = np.zeros(total, dtype=bool)  # True where a new polyline starts
-    breaks[np.cumsum(out_counts)[:-1][out_counts[1:] > 0] if len(out_counts) > 1 else []] = True
+    local = np.arange(total) - out_starts[feature_of]
+    index = starts[feature_of] + local
+    index[out_starts[close] + counts[close]] = starts[close]  # the closing point repeats the first
+    # Breaks: a new feature, or a gap inside a splittable feature, starts a polyline.
+    breaks = np.zeros(total, dtype=bool)
+    breaks[out_starts[out_counts > 0]] = True
     if total:
-        breaks[0] = True
         pts = points[index]
-        gap = np.linalg.norm(np.diff(pts[:, :2], axis=0), axis=1) > GAP_SPLIT_M
-        splittable = np.isin(types, [int(t) for t in _SPLITTABLE])[feature_of]
-        inner = gap & (feature_of[1:] == feature_of[:-1]) & splittable[1:]
-        breaks[1:] |= inner
+        step = np.diff(pts[:, :2], axis=0)
+        gap = np.einsum("ij,ij->i", step, step) > GAP_SPLIT_M ** 2
+        splittable = ((kinds >= 3) & (kinds <= 5))[feature_of]
+        breaks[1:] |= gap & (feature_of[1:] == feature_of[:-1]) & splittable[1:]
     piece_start = np.flatnonzero(breaks)
-    piece_counts = np.diff(np.concatenate([piece_start, [total]]))
+    piece_counts = np.diff(np.append(piece_start, total))
     return index, piece_counts, feature_of[piece_start]
 
 
-def _targets(ids: list[int]) -> list[int]:
-    """Ids in first-seen order, each once."""
-    return list(dict.fromkeys(ids))
+def _expand(a0: np.ndarray, na: np.ndarray, b0: np.ndarray, nb: np.ndarray
+            ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Every pair (a0 + p, b0 + q), p < na, q < nb, per row, a-major: sources, targets, and the row of each pair."""
+    n = na * nb
+    row = np.repeat(np.arange(len(n)), n)
+    q = np.arange(int(n.sum())) - np.repeat(np.cumsum(n) - n, n)
+    nb_row = nb[row]
+    return a0[row] + q // nb_row, b0[row] + q % nb_row, row
 
 
 def build_map(proto: scenario_pb2.Scenario, buf: bytes, buf_np: np.ndarray, feature_pos: list[tuple[int, int, int]],
               origin: np.ndarray, config: ConvertConfig, where: str) -> dict[str, np.ndarray]:
     features = proto.map_features
-    points, counts, kinds = _feature_points(proto, buf, buf_np, feature_pos)
+    scan = _scan_features(features)
+    kinds = np.array(scan["kinds"], dtype=np.int64)
+    counts = np.array(scan["counts"], dtype=np.int64)
+    points = _feature_points(features, buf_np, feature_pos, kinds, counts, scan["stops"])
     if not np.isfinite(points).all():
         raise SkipScenario("non-finite values", f"{where}: map points are not finite")
     keep = (kinds > 0) & (counts > 0)  # a feature with no points (or of a kind this proto does not name) is dropped
-    if not keep.all():
-        offsets = np.concatenate([[0], np.cumsum(counts)])
-        point_keep = np.repeat(keep, counts)
-        points, counts, kinds = points[point_keep], counts[keep], kinds[keep]
-        del offsets
     kept = np.flatnonzero(keep)
+    sub_type = np.array(scan["sub_type"], dtype=np.int64)[kept]
+    speed_mph = np.array(scan["speed"], dtype=np.float64)[kept]
+    ids = np.array(scan["ids"], dtype=np.int64)[kept]
+    if not keep.all():
+        points = points[np.repeat(keep, counts)]
+    kinds, counts = kinds[kept], counts[kept]
     index, piece_counts, piece_feature = _pieces(points, counts, kinds)
     n_features = len(kept)
-    ids = np.array([features[int(i)].id for i in kept], dtype=np.int64)
-    ptype = np.array([_FEATURES[k][1] for k in kinds.tolist()], dtype=np.uint8)
-    lane_type = np.zeros(n_features, dtype=np.uint8)
-    mark_type = np.zeros(n_features, dtype=np.uint8)
-    edge_type = np.zeros(n_features, dtype=np.uint8)
-    speed = np.full(n_features, np.nan, dtype=np.float32)
-    links: list[tuple[int, int, int]] = []  # (feature position, relation, target feature id)
-    for j, (i, kind) in enumerate(zip(kept.tolist(), kinds.tolist())):
-        f = features[i]
-        if kind == 3:
-            lane = f.lane
-            lane_type[j] = _LANE_TYPES[lane.type] if 0 <= lane.type < len(_LANE_TYPES) else LaneType.NONE
-            if lane.speed_limit_mph > 0:
-                speed[j] = lane.speed_limit_mph * MPH_TO_MPS
-            links += [(j, _PREDECESSOR, t) for t in _targets(list(lane.entry_lanes))]
-            links += [(j, _SUCCESSOR, t) for t in _targets(list(lane.exit_lanes))]
-            links += [(j, _LEFT_NEIGHBOR, t) for t in _targets([n.feature_id for n in lane.left_neighbors])]
-            links += [(j, _RIGHT_NEIGHBOR, t)
-                      for t in _targets([n.feature_id for n in lane.right_neighbors])]
-            links += [(j, _LEFT_BOUNDARY, t)
-                      for t in _targets([b.boundary_feature_id for b in lane.left_boundaries])]
-            links += [(j, _RIGHT_BOUNDARY, t)
-                      for t in _targets([b.boundary_feature_id for b in lane.right_boundaries])]
-        elif kind == 4:
-            t = f.road_line.type
-            mark_type[j] = _MARK_TYPES[t] if 0 <= t < len(_MARK_TYPES) else MarkType.UNKNOWN
-        elif kind == 5:
-            t = f.road_edge.type
-            edge_type[j] = _ROAD_EDGE_TYPES[t] if 0 <= t < len(_ROAD_EDGE_TYPES) else RoadEdgeType.UNKNOWN
-        elif kind == 7:
-            links += [(j, _CONTROLS, t) for t in _targets(list(f.stop_sign.lane))]
+    ptype = np.zeros(n_features, dtype=np.uint8)
+    for number, (_, polyline_type, _, _) in _FEATURES.items():
+        ptype[kinds == number] = polyline_type
+    lane_type = np.where(kinds == 3, _lookup(_LANE_TYPES, sub_type, LaneType.NONE), 0).astype(np.uint8)
+    mark_type = np.where(kinds == 4, _lookup(_MARK_TYPES, sub_type, MarkType.UNKNOWN), 0).astype(np.uint8)
+    edge_type = np.where(kinds == 5, _lookup(_ROAD_EDGE_TYPES, sub_type, RoadEdgeType.UNKNOWN), 0).astype(np.uint8)
+    speed = np.where((kinds == 3) & (speed_mph > 0), speed_mph * MPH_TO_MPS, np.nan).astype(np.float32)
 
     builder = MapBuilder()
     builder.extend(points[index], piece_counts, ptype[piece_feature], ids[piece_feature],
                    lane_type=lane_type[piece_feature], mark_type=mark_type[piece_feature],
                    road_edge_type=edge_type[piece_feature], speed_limit_mps=speed[piece_feature])
+    n_pieces = len(piece_feature)
     first_piece = np.full(n_features, -1, dtype=np.int64)
     last_piece = np.full(n_features, -1, dtype=np.int64)
-    np.maximum.at(last_piece, piece_feature, np.arange(len(piece_feature)))
-    first_piece[piece_feature[::-1]] = np.arange(len(piece_feature))[::-1]
+    last_piece[piece_feature] = np.arange(n_pieces)  # the last write per feature wins: its last piece
+    first_piece[piece_feature[::-1]] = np.arange(n_pieces)[::-1]
+    # The pieces of a split feature follow each other: per feature, its SUCCESSOR chain, then its PREDECESSOR one.
     split = np.flatnonzero(last_piece > first_piece)
-    position_of: dict[int, int] = {}
-    for j, fid in enumerate(ids.tolist()):
-        position_of.setdefault(fid, j)
-
-    fp, lp = first_piece.tolist(), last_piece.tolist()
-    for j in split.tolist():  # the pieces of a split feature follow each other
-        chain = np.arange(fp[j], lp[j])
-        builder.link(chain, EdgeType.SUCCESSOR, chain + 1)
-        builder.link(chain + 1, EdgeType.PREDECESSOR, chain)
-    edges: dict[int, tuple[list[int], list[int]]] = {int(r): ([], []) for r in EdgeType}
-    for j, relation, target in links:
-        k = position_of.get(target)
-        if k is None:
-            builder.link_external(lp[j] if relation == _SUCC else fp[j], EdgeType(relation), target)
-            continue
-        srcs, dsts = edges[relation]
-        if relation == _SUCC:
-            srcs.append(lp[j])
-            dsts.append(fp[k])
-        elif relation == _PRED:
-            srcs.append(fp[j])
-            dsts.append(lp[k])
-        else:
-            for a in range(fp[j], lp[j] + 1):
-                for b in range(fp[k], lp[k] + 1):
-                    srcs.append(a)
-                    dsts.append(b)
-    for relation, (srcs, dsts) in edges.items():
-        if srcs:
-            builder.link(np.array(srcs, dtype=np.int64), EdgeType(relation), np.array(dsts, dtype=np.int64))
+    if len(split):
+        chain = last_piece[split] - first_piece[split]
+        row = np.repeat(np.arange(len(split)), 2 * chain)
+        q = np.arange(len(row)) - np.repeat(np.cumsum(2 * chain) - 2 * chain, 2 * chain)
+        is_pred = q >= chain[row]
+        piece = first_piece[split][row] + q % chain[row]
+        builder.link_typed(piece + is_pred, np.where(is_pred, _PRED, _SUCC), piece + 1 - is_pred)
+    # Each link target once per (feature, relation), in first-seen order.
+    position = np.cumsum(keep) - 1  # source feature index -> kept position
+    link_counts = np.array(scan["link_counts"], dtype=np.int64)
+    num_features = len(keep)
+    link_feature = np.repeat(np.repeat(np.arange(num_features), 7), link_counts)
+    relation = np.repeat(np.tile(np.arange(7), num_features), link_counts)
+    target = np.array(scan["targets"], dtype=np.int64)
+    live = keep[link_feature]
+    src_j, relation, target = position[link_feature[live]], relation[live], target[live]
+    group = src_j * 7 + relation
+    order = np.lexsort((np.arange(len(target)), target, group))
+    new = np.ones(len(order), dtype=bool)
+    new[1:] = (group[order[1:]] != group[order[:-1]]) | (target[order[1:]] != target[order[:-1]])
+    first_seen = np.sort(order[new])
+    src_j, relation, target = src_j[first_seen], relation[first_seen], target[first_seen]
+    # A target id names the first kept feature with that id.
+    unique_ids, first_position = np.unique(ids, return_index=True)
+    at = np.minimum(np.searchsorted(unique_ids, target), max(len(unique_ids) - 1, 0))
+    found = unique_ids[at] == target if len(unique_ids) else np.zeros(len(target), dtype=bool)
+    dst_j = first_position[at] if len(unique_ids) else np.zeros(len(target), dtype=np.int64)
+    succ, pred = relation == _SUCC, relation == _PRED
+    external = ~found
+    builder.link_external_many(np.where(succ, last_piece[src_j], first_piece[src_j])[external], relation[external],
+                               target[external])
+    src_j, dst_j, relation, succ, pred = src_j[found], dst_j[found], relation[found], succ[found], pred[found]
+    # SUCCESSOR leaves the last piece for the target's first, PREDECESSOR the first for the last; every other
+    # relation joins every piece of the source to every piece of the target.
+    both = ~(succ | pred)
+    a0 = np.where(succ, last_piece[src_j], first_piece[src_j])
+    b0 = np.where(pred, last_piece[dst_j], first_piece[dst_j])
+    na = np.where(both, last_piece[src_j] - first_piece[src_j] + 1, 1)
+    nb = np.where(both, last_piece[dst_j] - first_piece[dst_j] + 1, 1)
+    srcs, dsts, row = _expand(a0, na, b0, nb)
+    rel = relation[row]
+    for r in np.unique(rel).tolist():
+        mask = rel == r
+        builder.link(srcs[mask], EdgeType(r), dsts[mask])
     arrays = builder.build(origin, config.map_spacing_m, config.map_tolerance_m)
-    arrays["_lane_piece"] = {fid: int(first_piece[j]) for fid, j in position_of.items() if kinds[j] == 3}
+    lanes = first_position[kinds[first_position] == 3]
+    arrays["_lane_piece"] = dict(zip(ids[lanes].tolist(), first_piece[lanes].tolist()))
     return arrays
 
 
@@ -468,34 +563,42 @@ def build_map(proto: scenario_pb2.Scenario, buf: bytes, buf_np: np.ndarray, feat
 
 def _signals(proto: scenario_pb2.Scenario, lane_piece: dict[int, int], origin: np.ndarray, horizon: int,
              num_steps: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
-    columns: dict[int, int] = {}
-    stop_points: list[tuple[float, float, float]] = []
-    cells: list[tuple[int, int, int]] = []
-    dropped: set[int] = set()
-    for t, dms in enumerate(proto.dynamic_map_states):
-        if t >= num_steps:
-            break
-        for ls in dms.lane_states:
-            lane = ls.lane
-            if lane not in lane_piece:
-                dropped.add(lane)
-                continue
-            s = columns.get(lane)
-            if s is None:
-                s = columns[lane] = len(columns)
-                p = ls.stop_point
-                stop_points.append((p.x, p.y, p.z))
-            state = ls.state
-            cells.append((t, s, state if 0 <= state <= _MAX_SIGNAL else 0))
-    state = np.zeros((horizon, len(columns)), dtype=np.uint8)
-    if cells:
-        c = np.array(cells, dtype=np.int64)
-        state[c[:, 0], c[:, 1]] = c[:, 2]
-    lanes = np.array([lane_piece[lane] for lane in columns], dtype=np.int32)
+    """Signal columns in order of first appearance; the proto is read in one flat pass, the rest is numpy."""
+    lanes_flat: list[int] = []
+    states_flat: list[int] = []
+    per_step: list[int] = []
+    steps = proto.dynamic_map_states
+    for dms in steps[:num_steps] if len(steps) > num_steps else steps:
+        lane_states = dms.lane_states
+        per_step.append(len(lane_states))
+        for ls in lane_states:
+            lanes_flat.append(ls.lane)
+            states_flat.append(ls.state)
+    lane = np.array(lanes_flat, dtype=np.int64)
+    known_ids = np.fromiter(lane_piece, dtype=np.int64, count=len(lane_piece))
+    known = np.isin(lane, known_ids)
+    dropped = len(np.unique(lane[~known]))
+    flat = np.flatnonzero(known)
+    ids, first, inverse = np.unique(lane[flat], return_index=True, return_inverse=True)
+    order = np.argsort(first, kind="stable")  # columns in order of first appearance
+    column = np.empty(len(ids), dtype=np.int64)
+    column[order] = np.arange(len(ids))
+    state = np.zeros((horizon, len(ids)), dtype=np.uint8)
+    if len(flat):
+        value = np.array(states_flat, dtype=np.int64)[flat]
+        step_of = np.repeat(np.arange(len(per_step)), per_step)
+        state[step_of[flat], column[inverse.ravel()]] = np.where((value >= 0) & (value <= _MAX_SIGNAL), value, 0)
+    step_start = np.cumsum(per_step) - per_step
+    stop_points = []
+    for i in flat[first[order]].tolist():  # the stop point where each signal's lane first appears
+        t = int(np.searchsorted(step_start, i, side="right")) - 1
+        p = steps[t].lane_states[i - int(step_start[t])].stop_point
+        stop_points.append((p.x, p.y, p.z))
+    lanes = np.array([lane_piece[lane_id] for lane_id in ids[order].tolist()], dtype=np.int32)
     stops = (np.array(stop_points, dtype=np.float64).reshape(-1, 3) - origin).astype(np.float32)
     if not np.isfinite(stops).all():
         raise SkipScenario("non-finite values", "traffic signal stop point is not finite")
-    return lanes, stops, state, len(dropped)
+    return lanes, stops, state, dropped
 
 
 # ------------------------------------------------------------------------------------------------------------

@@ -8,6 +8,7 @@ computed from the files directly (csv module, regex, ElementTree), not through t
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import math
 import re
@@ -20,7 +21,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from smartpretrain.convert.argoverse1.city_map import MapFormatError, map_fingerprint, parse_city_map
+from smartpretrain.convert.argoverse1 import city_map as city_map_module
+from smartpretrain.convert.argoverse1.city_map import (
+    MapFormatError,
+    map_fingerprint,
+    parse_city_map,
+    parse_city_map_streaming,
+)
 from smartpretrain.convert.argoverse1.discover import discover
 from smartpretrain.convert.argoverse1.read import OBSERVED_STEPS, derive_motion, read_scenario
 from smartpretrain.convert.argoverse1.write import (
@@ -206,6 +213,90 @@ def test_parser_matches_the_xml(sample: Path) -> None:
             links = sorted(zip(parsed.link_type[lo:hi].tolist(), parsed.link_target_id[lo:hi].tolist()))
             assert links == sorted((int(r), t) for r, t in expected[lane_id]["links"])
             np.testing.assert_allclose(parsed.bbox[i], expected[lane_id]["bbox"])
+
+
+def assert_same_map(a, b) -> None:  # noqa: ANN001 - two CityMap
+    """Every field of two parsed maps equal, arrays dtype and all."""
+    for f in dataclasses.fields(a):
+        x, y = getattr(a, f.name), getattr(b, f.name)
+        if f.name == "grid":
+            for g in dataclasses.fields(x):
+                assert np.array_equal(getattr(x, g.name), getattr(y, g.name)), g.name
+        elif isinstance(x, np.ndarray):
+            assert x.dtype == y.dtype and x.shape == y.shape and np.array_equal(x, y), f.name
+        else:
+            assert x == y, f.name
+
+
+def test_fast_parser_equals_the_streaming_parser(sample: Path, tmp_path: Path) -> None:
+    lattice = write_lattice_maps(tmp_path / "lattice", size_m=1000.0)
+    for path in [sample / "maps" / n for n in CITY_MAP_FILES.values()] + sorted(lattice.glob("*.xml")):
+        assert city_map_module._parse_fast(path.read_bytes()) is not None  # the fast path itself is tested
+        assert_same_map(parse_city_map(path, "MIA"), parse_city_map_streaming(path, "MIA"))
+
+
+@pytest.mark.parametrize("variant", ["attribute order", "comment", "entity", "single quotes", "nested node"])
+def test_other_layouts_go_to_the_streaming_parser(tmp_path: Path, variant: str) -> None:
+    way = ('<way lane_id="2"><tag k="turn_direction" v="LEFT"/><nd ref="1"/><nd ref="0"/>'
+           '<tag k="successor" v="3"/></way>')
+    nodes = '<node id="0" x="10.5" y="-2"/><node id="1" x="0" y="0"/>'
+    if variant == "attribute order":
+        nodes = nodes.replace('<node id="0" x="10.5" y="-2"/>', '<node x="10.5" id="0" y="-2"/>')
+    elif variant == "comment":
+        way += "<!-- a <way> that is not one -->"
+    elif variant == "entity":
+        way = way.replace('v="LEFT"', 'v="&#76;EFT"')
+    elif variant == "single quotes":
+        nodes = nodes.replace('y="-2"', "y='-2'")
+    else:
+        way = way.replace('<nd ref="0"/>', '<nd ref="0"/><node id="5" x="1" y="1"/>')
+    path = tmp_path / "m.xml"
+    path.write_text(f'<?xml version="1.0"?>\n<ArgoverseVectorMap>\n{nodes}\n{way}\n</ArgoverseVectorMap>\n')
+    assert city_map_module._parse_fast(path.read_bytes()) is None
+    parsed = parse_city_map(path)
+    assert_same_map(parsed, parse_city_map_streaming(path))
+    assert parsed.lane_ids.tolist() == [2] and parsed.turn_direction.tolist() == [1]
+
+
+_PRELOAD = """
+import json, sys
+from pathlib import Path
+from smartpretrain.convert.argoverse1 import city_map as m
+maps = Path(sys.argv[1])
+m.preload_city_maps(maps)
+out = {}
+for path in sorted(maps.glob(m.MAP_GLOB)):
+    got = m._CACHE[m._cache_key(path)]
+    if isinstance(got, m.MapFormatError):
+        out[path.name] = "error: " + str(got)
+        continue
+    want = m.parse_city_map(path, m._city_of(path))
+    out[path.name] = [bool(m.np.array_equal(getattr(got, f), getattr(want, f))) for f in
+                      ("lane_ids", "points", "offsets", "link_target", "bbox", "turn_direction")] + [
+                      got.city == want.city, got.path == want.path,
+                      bool(m.np.array_equal(got.grid.keys, want.grid.keys)), got.grid.nx == want.grid.nx]
+print(json.dumps({"polars_loaded": "polars" in sys.modules, "maps": out}))
+"""
+
+
+def test_parallel_preload_gives_the_parsed_maps(sample: Path, tmp_path: Path) -> None:
+    """The parent's preload parses cities in forked processes (in a fresh process without polars, as sp-convert)."""
+    maps = tmp_path / "maps"
+    shutil.copytree(sample / "maps", maps)
+    (maps / "pruned_argoverse_XXX_1_vector_map.xml").write_text("<ArgoverseVectorMap><way lane_id=")
+    done = subprocess.run([sys.executable, "-c", _PRELOAD, str(maps)], capture_output=True, text=True, check=True)
+    report = json.loads(done.stdout.strip().splitlines()[-1])
+    assert not report["polars_loaded"]
+    assert set(report["maps"]) == {*CITY_MAP_FILES.values(), "pruned_argoverse_XXX_1_vector_map.xml"}
+    for name in CITY_MAP_FILES.values():
+        assert all(report["maps"][name]), name
+    assert report["maps"]["pruned_argoverse_XXX_1_vector_map.xml"].startswith("error: ")
+    assert "pruned_argoverse_XXX_1_vector_map.xml" in report["maps"]["pruned_argoverse_XXX_1_vector_map.xml"]
+
+
+def test_map_bytes_round_trip(sample: Path) -> None:
+    parsed = parse_city_map(sample / "maps" / CITY_MAP_FILES["PIT"], "PIT")
+    assert_same_map(city_map_module._map_from_bytes(city_map_module._map_to_bytes(parsed)), parsed)
 
 
 def test_crop_keeps_every_lane_in_reach_with_its_links(sample: Path) -> None:

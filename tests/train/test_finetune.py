@@ -73,8 +73,8 @@ def test_eval_matches_av2_metrics_and_predict_writes_parquet(shard_sets: dict[st
     result = CliRunner().invoke(app, ["eval", str(run), "--shards", shard_sets["val"], "--out", str(out),
                                       "--no-progress", "--batch-size", "3"])
     assert result.exit_code == 0, result.output
-    assert "| minADE |" in result.output and f"| {shard_sets['val']} | 6 |" in result.output
-    ours = json.loads(out.read_text())[shard_sets["val"]]
+    assert "| minADE |" in result.output and f"| {run} | {shard_sets['val']} | 6 |" in result.output
+    ours = json.loads(out.read_text())[str(run)][shard_sets["val"]]
 
     # reference: every val scenario on its own, av2's functions on the scored agents, in the agent frame
     backbone = backbone_from_run(run)
