@@ -1,0 +1,133 @@
+"""Pre-training step vs a supervised step of the same backbone on the same scenarios, and peak memory.
+
+Both steps run on the same B generated AV2 scenarios: the supervised step on their downstream samples (history
+ending at the current step, the 60-step future as label: forward + HiVT loss + backward + AdamW), the SmartPretrain
+step on one window pair of each (online encoder + heads with gradients, momentum encoder without, TCL + TRL,
+backward, AdamW, EMA). Each kind runs in a fresh child process so that its peak memory (RSS on CPU,
+max_memory_allocated on CUDA) is its own; times are the median of the timed steps after warm-up steps.
+
+Usage: .venv/bin/python bench/pretrain_step.py [--model hivt64] [--batch 16] [--steps 5] [--device cpu]
+Target (issue 5): pre-training step <= 1.6x the supervised step.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+
+def scenarios(count: int, seed: int) -> list:
+    from smartpretrain.convert.argoverse2.read import read_scenario
+    from smartpretrain.convert.argoverse2.write import write_sample
+    from smartpretrain.convert.config import ConvertConfig
+
+    with tempfile.TemporaryDirectory() as tmp:
+        paths = write_sample(Path(tmp) / "train", count, seed, progress=False)
+        config = ConvertConfig("argoverse2", track_filter="all")
+        return [read_scenario(p, "train", config)[0] for p in paths]
+
+
+def run_kind(kind: str, args: argparse.Namespace) -> dict:
+    from smartpretrain.train.backbones import build
+    from smartpretrain.train.optim import build_optimizer
+    from smartpretrain.train.pair_batch import collate_pair_batch
+    from smartpretrain.train.pairs import pair_rng
+    from smartpretrain.train.ssl import SmartPretrain
+    from smartpretrain.train.views import draw_window_starts, pair_at
+
+    torch.manual_seed(0)
+    device = torch.device(args.device)
+    data = scenarios(args.batch, seed=5)
+    future = data[0].num_native_steps - data[0].current_step - 1
+    options = {"future_steps": future}
+    if args.lane_spacing:
+        options["lane_spacing_m"] = args.lane_spacing
+    backbone = build(args.model, **options)
+    if kind == "supervised":
+        batch = backbone.to_device(backbone.collate([backbone.featurize(s) for s in data]), device)
+        model = backbone.to(device)
+
+        def step() -> None:
+            loss = backbone.loss(batch, model(batch))
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+    else:
+        pairs = []
+        for s in data:
+            starts = draw_window_starts(s.num_native_steps, backbone.history_steps, pair_rng(0, 0, s))
+            pairs.append(pair_at(s, starts[0], starts[1], backbone.history_steps))
+        pairs = [p for p in pairs if p is not None]
+        model = SmartPretrain(backbone).to(device)
+        batch = collate_pair_batch(backbone, pairs).to(device, backbone)
+        counter = {"k": 0}
+
+        def step() -> None:
+            loss = model(batch)["loss"]
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+            counter["k"] += 1
+            model.update_momentum(counter["k"], 1000)
+    optimizer, _ = build_optimizer([model], lr=1e-4, weight_decay=1e-4, total_steps=1000, warmup_steps=0)
+    model.train()
+    times = []
+    for i in range(args.warmup + args.steps):
+        if device.type == "cuda":
+            torch.cuda.synchronize()
+        start = time.perf_counter()
+        step()
+        if device.type == "cuda":
+            torch.cuda.synchronize()
+        if i >= args.warmup:
+            times.append(time.perf_counter() - start)
+    if device.type == "cuda":
+        peak_mb = torch.cuda.max_memory_allocated() / 2**20
+    else:
+        peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    agents = int(batch.anchor.num_agents) if kind == "ssl" else int(batch.num_agents)
+    return {"kind": kind, "median_s": statistics.median(times), "peak_mb": peak_mb, "agents": agents,
+            "params": sum(p.numel() for p in backbone.parameters())}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--model", default="hivt64")
+    parser.add_argument("--batch", type=int, default=16)
+    parser.add_argument("--steps", type=int, default=5)
+    parser.add_argument("--warmup", type=int, default=2)
+    parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    parser.add_argument("--lane-spacing", type=float, default=None, help="HiVT lane_spacing_m (default: the map's)")
+    parser.add_argument("--child", choices=["supervised", "ssl"], help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.child:
+        print(json.dumps(run_kind(args.child, args)))
+        return
+    results = {}
+    for kind in ("supervised", "ssl"):
+        command = [sys.executable, __file__, "--child", kind, "--model", args.model, "--batch", str(args.batch),
+                   "--steps", str(args.steps), "--warmup", str(args.warmup), "--device", args.device]
+        if args.lane_spacing:
+            command += ["--lane-spacing", str(args.lane_spacing)]
+        out = subprocess.run(command, check=True, capture_output=True, text=True).stdout
+        results[kind] = json.loads(out.strip().splitlines()[-1])
+    sup, ssl = results["supervised"], results["ssl"]
+    print(f"{args.model} on {args.device}, {args.batch} AV2 scenarios ({sup['agents']} agents downstream, "
+          f"{ssl['agents']} in the anchor windows), lane spacing {args.lane_spacing or 'as the map'}")
+    print(f"supervised step      {sup['median_s']:8.3f} s   peak {sup['peak_mb']:8.0f} MB")
+    print(f"SmartPretrain step   {ssl['median_s']:8.3f} s   peak {ssl['peak_mb']:8.0f} MB")
+    print(f"ratio                {ssl['median_s'] / sup['median_s']:8.2f}x time  "
+          f"{ssl['peak_mb'] / sup['peak_mb']:.2f}x memory   (target <= 1.6x time)")
+
+
+if __name__ == "__main__":
+    main()
