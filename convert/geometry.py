@@ -91,11 +91,10 @@ def _corners(points: np.ndarray, offsets: np.ndarray, spacing: float, tolerance:
     is_corner = np.zeros(len(points), dtype=bool)
     if len(points) < 3:
         return is_corner
-    incoming = points[1:-1] - points[:-2]
-    outgoing = points[2:] - points[1:-1]
-    norms = _row_norm(incoming) * _row_norm(outgoing)
-    cos_turn = np.divide(np.einsum("ij,ij->i", incoming, outgoing), norms, out=np.ones(len(norms)),
-                         where=norms > 0)
+    seg = np.diff(points, axis=0)  # incoming segment of vertex i + 1 is seg[i], its outgoing one seg[i + 1]
+    seg_len = _row_norm(seg)
+    norms = seg_len[:-1] * seg_len[1:]
+    cos_turn = np.divide(np.einsum("ij,ij->i", seg[:-1], seg[1:]), norms, out=np.ones(len(norms)), where=norms > 0)
     max_turn = 2 * np.arcsin(min(1.0, 2 * tolerance / spacing))
     is_corner[1:-1] = cos_turn < np.cos(max_turn)
     return is_corner

@@ -11,6 +11,24 @@ import typer
 
 app = typer.Typer(help=__doc__, no_args_is_help=True, add_completion=False)
 
+ModelOptions = Annotated[list[str] | None, typer.Option(
+    "--model-option", help="Backbone constructor option KEY=VALUE, repeatable (e.g. lane_spacing_m=5, dropout=0.0); "
+    "values are read as JSON when they parse, else as strings.")]
+
+
+def parse_model_options(items: list[str] | None) -> dict:
+    """["lane_spacing_m=5", "name=x"] → {"lane_spacing_m": 5, "name": "x"}."""
+    options = {}
+    for item in items or ():
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise typer.BadParameter(f"{item!r} is not KEY=VALUE", param_hint="--model-option")
+        try:
+            options[key] = json.loads(value)
+        except json.JSONDecodeError:
+            options[key] = value
+    return options
+
 Shards = Annotated[list[str], typer.Option(
     "--shards", help="Shard set: a folder (searched for manifest.json), a manifest path or an http(s)/s3/gs URL. "
     "Repeat to mix several sets (all shuffled together).")]
@@ -22,6 +40,7 @@ def pretrain(
     out: Annotated[Path, typer.Option(help="Run folder (config, environment, metrics.csv, checkpoints).")] = Path(
         "runs/pretrain"),
     model: Annotated[str, typer.Option(help="Backbone preset, e.g. hivt64, hivt128.")] = "hivt64",
+    model_option: ModelOptions = None,
     history_steps: Annotated[int | None, typer.Option(
         help="Window length H in steps (default: the model preset's, HiVT 20).")] = None,
     weight: Annotated[list[float] | None, typer.Option(
@@ -77,7 +96,7 @@ def pretrain(
             lr=lr, weight_decay=weight_decay, warmup_steps=warmup_steps, tau=tau, lam=lam, tcl=tcl, trl=trl,
             recon_loss=recon_loss, base_momentum=base_momentum, ordered=not unordered, seed=seed, workers=workers,
             shuffle_buffer=shuffle_buffer, skip_corrupt=skip_corrupt, checkpoint_every=checkpoint_every,
-            log_every=log_every, device=device)
+            log_every=log_every, device=device, model_options=parse_model_options(model_option))
         if (Path(config.out) / "config.json").exists():
             raise typer.BadParameter(f"{config.out} already holds a run; use --resume {config.out} or another --out",
                                      param_hint="--out")
@@ -103,6 +122,7 @@ def finetune(
     shards: Shards = None,
     out: Annotated[Path, typer.Option(help="Run folder.")] = Path("runs/finetune"),
     model: Annotated[str, typer.Option(help="Backbone preset (the encoder file's, when --init).")] = "hivt64",
+    model_option: ModelOptions = None,
     init: Annotated[Path | None, typer.Option(
         help="Encoder weights from `sp-train export-encoder`; without it the model trains from scratch.")] = None,
     history_steps: Annotated[int | None, typer.Option(
@@ -135,14 +155,17 @@ def finetune(
     else:
         if not shards:
             raise typer.BadParameter("give at least one --shards", param_hint="--shards")
+        options = parse_model_options(model_option)
         if init is not None:
-            model = str(read_encoder(init)["model"])
+            encoder = read_encoder(init)
+            model = str(encoder["model"])
+            options = {**encoder.get("model_options", {}), **options}
         config = FinetuneConfig(
             shards=list(shards), out=str(out), model=model, init=str(init) if init else None,
             history_steps=history_steps, future_steps=future_steps, epochs=epochs, max_steps=max_steps,
             batch_size=batch_size, lr=lr, weight_decay=weight_decay, warmup_steps=warmup_steps, seed=seed,
             workers=workers, skip_corrupt=skip_corrupt, checkpoint_every=checkpoint_every, log_every=log_every,
-            device=device)
+            device=device, model_options=options)
         if (Path(config.out) / "config.json").exists():
             raise typer.BadParameter(f"{config.out} already holds a run; use --resume {config.out} or another --out",
                                      param_hint="--out")

@@ -14,9 +14,12 @@ nodes may come before or after the ways that use them, links may name lanes abse
 "pruned"). It is strict where guessing would corrupt the map: a `<nd>` naming no node, a way without nodes or
 lane_id, non-numeric coordinates or ids raise `MapFormatError` naming the file.
 
-Real files are ~50-100 MB, so the XML is streamed with `iterparse` and every finished element is cleared; a city
-is parsed once per process (`load_city_map` caches by path, size and mtime) because every worker converts many
-sequences of the same two cities.
+Parsing is the serial part of a run (bench/convert_av1.py), so it is fast twice over. Files in the exact layout
+argoverse-api writes are read by whole-file regex passes and numpy (`_parse_fast`, ~2-3x ElementTree); any other
+layout, malformed files included, goes to a streaming `iterparse` reader that clears every finished element
+(real files are ~50-100 MB) and words the errors; both give identical maps (tested). A city is parsed once per
+process (`load_city_map` caches by path, size and mtime) because every worker converts many sequences of the
+same two cities, and before a multi-worker run the parent parses the cities in parallel (`preload_city_maps`).
 """
 
 from __future__ import annotations

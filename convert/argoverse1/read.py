@@ -256,6 +256,6 @@ def _read_scenario(path: Path, split: str, config: ConvertConfig) -> tuple[Scena
 
 
 def prepare(config: ConvertConfig) -> None:
-    """Parse every city map once in the parent before workers fork, so they inherit it instead of each re-parsing."""
+    """Parse every city map once in the parent before workers fork (cities in parallel), so they inherit them."""
     if config.map_dir:
         preload_city_maps(Path(config.map_dir))

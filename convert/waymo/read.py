@@ -8,7 +8,9 @@ map feature's points begin, and since protobuf writes a repeated message as cons
 records (a MapPoint is 29 bytes, an ObjectState with all ten fields 61), all of them are gathered and decoded at
 once. Every such record's tag bytes are checked first; a track or feature whose records do not have that exact
 shape (a missing or extra field, an unknown field, another field order) is read through the proto instead, so
-the fast path never changes a value, only the time.
+the fast path never changes a value, only the time. Traffic-signal lane states (~1-3k per scenario) are decoded
+the same way. What is still read through the proto (ids, types, lane links) is read in one pass into flat lists,
+and links, gap splits and edges are built with numpy: per-link Python was most of the remaining time.
 
 Tracks: every track, with `--tracks complete` only those valid on every native step plus the sdc and the tracks
 to predict whatever their length (the schema validator exempts ego, focal and scored tracks). position = center
@@ -229,15 +231,19 @@ def _first(buf: bytes, start: int, end: int, number: int) -> int:
     return -1
 
 
-def _locate(buf: bytes) -> tuple[list[tuple[int, int]], list[tuple[int, int, int]]]:
-    """(first state key, payload end) per track, and (oneof number, first point key, payload end) per feature.
+def _locate(buf: bytes) -> tuple[list[tuple[int, int]], list[tuple[int, int, int]], list[tuple[int, int]]]:
+    """(first state key, payload end) per track, (oneof number, first point key, payload end) per feature, and
+    (payload start, end) per dynamic map state.
 
-    -1 where not found; the lists follow the proto's order of tracks and map_features.
+    -1 where not found; the lists follow the proto's order of tracks, map_features and dynamic_map_states.
     """
     track_pos: list[tuple[int, int]] = []
     feature_pos: list[tuple[int, int, int]] = []
+    signal_pos: list[tuple[int, int]] = []
     for number, _, start, end in _fields(buf, 0, len(buf)):
-        if number == 2:
+        if number == 7:
+            signal_pos.append((start, end))
+        elif number == 2:
             track_pos.append((_first(buf, start, end, 3), end))
         elif number == 8:
             found = (0, -1, -1)
@@ -245,7 +251,7 @@ def _locate(buf: bytes) -> tuple[list[tuple[int, int]], list[tuple[int, int, int
                 if n in _FEATURES:
                     found = (n, _first(buf, sub_start, sub_end, _FEATURES[n][2]), sub_end)
             feature_pos.append(found)
-    return track_pos, feature_pos
+    return track_pos, feature_pos, signal_pos
 
 
 # ------------------------------------------------------------------------------------------------------------
@@ -561,20 +567,92 @@ def build_map(proto: scenario_pb2.Scenario, buf: bytes, buf_np: np.ndarray, feat
 # ------------------------------------------------------------------------------------------------------------
 
 
-def _signals(proto: scenario_pb2.Scenario, lane_piece: dict[int, int], origin: np.ndarray, horizon: int,
-             num_steps: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
-    """Signal columns in order of first appearance; the proto is read in one flat pass, the rest is numpy."""
+# TrafficSignalLaneState {1: lane (a non-negative varint, n = 1-9 bytes), 2: state (1 byte), 3: stop_point (a 27-byte
+# MapPoint)} behind key 0x0a + a one-byte length: 34 + n bytes.
+_STOP_DTYPE = np.dtype({"names": ["x", "y", "z"], "formats": ["<f8"] * 3, "offsets": [1, 10, 19], "itemsize": 27})
+_RAW_STOP = np.dtype((np.void, 27))
+
+
+def _lane_states_fast(buf_np: np.ndarray, spans: list[tuple[int, int]], num_steps: int
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+    """(lane, state, stop point [K,3]) of every lane state in step order and lane states per step, decoded from the
+    record bytes; None unless every record has exactly the common shape (then the proto is read instead).
+
+    Like the track states: one numpy step per lane-state index, over all time steps at once.
+    """
+    spans = spans[:num_steps]
+    start = np.array([a for a, _ in spans], dtype=np.int64)
+    end = np.array([b for _, b in spans], dtype=np.int64)
+    limit = len(buf_np) - 64
+    pos = start.copy()
+    rows = []
+    active = pos < end
+    while active.any():
+        if len(rows) > 4096:
+            return None
+        at = np.minimum(pos, limit)
+        rows.append(np.where(active, at, -1))
+        pos = np.where(active, at + 2 + buf_np[at + 1], pos)
+        active = pos < end
+    if (pos != end).any():
+        return None
+    table = np.stack(rows, axis=1) if rows else np.zeros((len(spans), 0), dtype=np.int64)
+    present = table >= 0
+    p = table[present]  # record positions, step-major
+    length = buf_np[p + 1].astype(np.int64)
+    n = length - 32  # bytes of the lane id varint
+    ok = (buf_np[p] == 0x0A) & (length < 0x80) & (buf_np[p + 2] == 0x08) & (n >= 1) & (n <= 9)
+    lane = np.zeros(len(p), dtype=np.int64)
+    for j in range(9):
+        byte = buf_np[p + 3 + j].astype(np.int64)
+        inside = j < n
+        ok &= ~inside | ((byte >= 0x80) == (j < n - 1))
+        lane |= np.where(inside, (byte & 0x7F) << (7 * j), 0)
+    q = p + 3 + np.clip(n, 0, 9)
+    ok &= (buf_np[q] == 0x10) & (buf_np[q + 1] < 0x80) & (buf_np[q + 2] == 0x1A) & (buf_np[q + 3] == 27)
+    ok &= (buf_np[q + 4] == 0x09) & (buf_np[q + 13] == 0x11) & (buf_np[q + 22] == 0x19)
+    if not ok.all():
+        return None
+    stop = _records(buf_np, _RAW_STOP)[q + 4].view(_STOP_DTYPE)
+    stops = np.stack([stop["x"], stop["y"], stop["z"]], axis=1)
+    return lane, buf_np[q + 1].astype(np.int64), stops, present.sum(axis=1)
+
+
+def _signals(proto: scenario_pb2.Scenario, buf_np: np.ndarray, signal_pos: list[tuple[int, int]],
+             lane_piece: dict[int, int], origin: np.ndarray, horizon: int, num_steps: int
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    """Signal columns in order of first appearance: lane states decoded in bulk where the wire shape allows,
+    else read from the proto in one flat pass; the rest is numpy."""
+    steps = proto.dynamic_map_states
+    fast = _lane_states_fast(buf_np, signal_pos, num_steps) if len(signal_pos) == len(steps) else None
+    if fast is not None:
+        lane, states, all_stops, per_step = fast
+        return _signal_arrays(lane, states, per_step, lambda i: tuple(all_stops[i].tolist()), lane_piece, origin,
+                              horizon)
     lanes_flat: list[int] = []
     states_flat: list[int] = []
     per_step: list[int] = []
-    steps = proto.dynamic_map_states
     for dms in steps[:num_steps] if len(steps) > num_steps else steps:
         lane_states = dms.lane_states
         per_step.append(len(lane_states))
         for ls in lane_states:
             lanes_flat.append(ls.lane)
             states_flat.append(ls.state)
-    lane = np.array(lanes_flat, dtype=np.int64)
+    step_start = np.cumsum(per_step) - per_step
+
+    def stop_point(i: int) -> tuple[float, float, float]:
+        t = int(np.searchsorted(step_start, i, side="right")) - 1
+        p = steps[t].lane_states[i - int(step_start[t])].stop_point
+        return p.x, p.y, p.z
+
+    return _signal_arrays(np.array(lanes_flat, dtype=np.int64), np.array(states_flat, dtype=np.int64),
+                          np.array(per_step, dtype=np.int64), stop_point, lane_piece, origin, horizon)
+
+
+def _signal_arrays(lane: np.ndarray, states: np.ndarray, per_step: np.ndarray, stop_point,  # noqa: ANN001
+                   lane_piece: dict[int, int], origin: np.ndarray, horizon: int
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    """Columns, stop points (`stop_point(i)` of lane state i), states [horizon, S] and the dropped lane count."""
     known_ids = np.fromiter(lane_piece, dtype=np.int64, count=len(lane_piece))
     known = np.isin(lane, known_ids)
     dropped = len(np.unique(lane[~known]))
@@ -585,15 +663,10 @@ def _signals(proto: scenario_pb2.Scenario, lane_piece: dict[int, int], origin: n
     column[order] = np.arange(len(ids))
     state = np.zeros((horizon, len(ids)), dtype=np.uint8)
     if len(flat):
-        value = np.array(states_flat, dtype=np.int64)[flat]
+        value = states[flat]
         step_of = np.repeat(np.arange(len(per_step)), per_step)
         state[step_of[flat], column[inverse.ravel()]] = np.where((value >= 0) & (value <= _MAX_SIGNAL), value, 0)
-    step_start = np.cumsum(per_step) - per_step
-    stop_points = []
-    for i in flat[first[order]].tolist():  # the stop point where each signal's lane first appears
-        t = int(np.searchsorted(step_start, i, side="right")) - 1
-        p = steps[t].lane_states[i - int(step_start[t])].stop_point
-        stop_points.append((p.x, p.y, p.z))
+    stop_points = [stop_point(i) for i in flat[first[order]].tolist()]  # where each signal's lane first appears
     lanes = np.array([lane_piece[lane_id] for lane_id in ids[order].tolist()], dtype=np.int32)
     stops = (np.array(stop_points, dtype=np.float64).reshape(-1, 3) - origin).astype(np.float32)
     if not np.isfinite(stops).all():
@@ -670,9 +743,9 @@ def scenario_from_proto(data: bytes, split: str, config: ConvertConfig, where: s
         raise SkipScenario("empty scenario", f"{where}: scenario {sid} has no tracks")
     buf_np = np.concatenate([np.frombuffer(data, dtype=np.uint8), np.zeros(64, dtype=np.uint8)])  # gathers may overrun
     try:
-        track_pos, feature_pos = _locate(data)
+        track_pos, feature_pos, signal_pos = _locate(data)
     except (ValueError, IndexError):  # protobuf accepted it, our walker did not: use the slow path throughout
-        track_pos, feature_pos = [], []
+        track_pos, feature_pos, signal_pos = [], [], []
     s = _track_arrays(proto, buf_np, track_pos, num_steps, where)
     valid = s["valid"]
     num_tracks = len(proto.tracks)
@@ -727,7 +800,8 @@ def scenario_from_proto(data: bytes, split: str, config: ConvertConfig, where: s
 
     map_arrays = build_map(proto, data, buf_np, feature_pos, origin, config, where)
     lane_piece = map_arrays.pop("_lane_piece")
-    signal_lane, signal_stop, signal_state, dropped = _signals(proto, lane_piece, origin, horizon, num_steps)
+    signal_lane, signal_stop, signal_state, dropped = _signals(proto, buf_np, signal_pos, lane_piece, origin, horizon,
+                                                                     num_steps)
     attributes = {"sdc_track_index": str(sdc)}
     if dropped:
         attributes["signals_without_lane"] = str(dropped)

@@ -301,3 +301,36 @@ def test_testing_split_has_history_only(tmp_path: Path) -> None:
         sc, _ = read_scenario(item, "testing", ConvertConfig("waymo"))
         validate(sc)
         assert sc.num_native_steps == 11 and sc.current_step == 10
+
+
+def test_bulk_decoded_paths_equal_the_proto_paths(real_record: Path, sample_dir: Path, monkeypatch) -> None:  # noqa: ANN001
+    """Tracks, map points and signals decoded from the record bytes equal the same read through the proto objects
+    (the walker made to fail, so every field takes the proto path), on the real record and generated ones."""
+    from smartpretrain.convert.waymo import read as womd_read
+
+    items = discover(real_record)["training"] + discover(sample_dir)["training"][:3]
+    data = [(tfrecord.read_record(*_span(item)), item) for item in items]
+    for record, _ in data:
+        track_pos, feature_pos, signal_pos = womd_read._locate(record)
+        buf_np = np.concatenate([np.frombuffer(record, dtype=np.uint8), np.zeros(64, dtype=np.uint8)])
+        assert womd_read._lane_states_fast(buf_np, signal_pos, 91) is not None  # the fast path is what runs
+    fast = [scenario_from_proto(record, "training", CONFIG_ALL)[0] for record, _ in data]
+
+    def fail(buf: bytes) -> None:
+        raise ValueError("walker off")
+
+    monkeypatch.setattr(womd_read, "_locate", fail)
+    slow = [scenario_from_proto(record, "training", CONFIG_ALL)[0] for record, _ in data]
+    for a, b in zip(fast, slow):
+        for name in ("position", "heading", "velocity", "size", "valid", "map_points", "polyline_offsets",
+                     "edge_index", "edge_type", "external_edge_src", "external_edge_target_id", "signal_lane",
+                     "signal_stop_point", "signal_state"):
+            assert np.array_equal(getattr(a, name), getattr(b, name)), name
+        assert a.signal_lane.size > 0
+
+
+def _span(item: str) -> tuple[str, int, int, int]:
+    from smartpretrain.convert.waymo.discover import parse_item
+
+    path, index, offset, length, _ = parse_item(item)
+    return path, offset, length, index
