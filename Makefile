@@ -19,7 +19,8 @@ SP_TRAIN = $(if $(filter-out 0,$(GPUS)),$(BIN)/torchrun --standalone --nproc-per
 
 help:
 	@echo "make install   create $(VENV) (torch CPU wheel first, then the package with test extras and WOMD protos)"
-	@echo "make demo      generate small native AV1/AV2/WOMD samples, convert them, validate and list the shards"
+	@echo "make demo      generate small AV1/AV2/WOMD samples, convert, pre-train HiVT-64 on the mix, fine-tune"
+	@echo "               on AV2 (pre-trained vs scratch), evaluate both, draw predictions (~6 min on 2 cores)"
 	@echo "make pretrain  SmartPretrain MODEL=$(MODEL) on SHARDS (default: the demo's train shards, made if missing);"
 	@echo "               GPUS=8 runs torchrun + DDP; EPOCHS, BATCH, RUN, PRETRAIN_ARGS='--lr 1e-3 ...'; reruns resume"
 	@echo "make test      run the test suite (pytest)"
@@ -42,9 +43,29 @@ test:
 lint:
 	$(BIN)/ruff check .
 
+# The whole story on a laptop: pre-train HiVT-64 on the mix of all three datasets, fine-tune on AV2 from the
+# pre-trained encoder and from scratch with the same budget, evaluate both on AV2 val, draw predictions.
+DEMO_PRETRAIN_EPOCHS ?= 4
+DEMO_FINETUNE_EPOCHS ?= 8
+DEMO_RUNS := $(DEMO)/runs
 demo: demo-shards
 	$(BIN)/sp-shards validate $(DEMO)/shards
 	$(BIN)/sp-shards ls $(DEMO)/shards
+	$(BIN)/sp-shards stats $(DEMO)/shards --md $(DEMO)/stats.md --png-dir $(DEMO)/stats > /dev/null
+	rm -rf $(DEMO_RUNS)
+	$(BIN)/sp-train pretrain --model hivt64 $(foreach s,$(DEMO_TRAIN_SHARDS),--shards $(s)) \
+		--epochs $(DEMO_PRETRAIN_EPOCHS) --batch-size 16 --out $(DEMO_RUNS)/pretrain > /dev/null
+	$(BIN)/sp-train show-reconstruction $(DEMO_RUNS)/pretrain --out $(DEMO_RUNS)/reconstruction.png
+	$(BIN)/sp-train export-encoder $(DEMO_RUNS)/pretrain --out $(DEMO_RUNS)/encoder.pt
+	$(BIN)/sp-train finetune --init $(DEMO_RUNS)/encoder.pt --shards $(DEMO)/shards-all/argoverse2/train \
+		--epochs $(DEMO_FINETUNE_EPOCHS) --batch-size 16 --out $(DEMO_RUNS)/finetune-pretrained > /dev/null
+	$(BIN)/sp-train finetune --model hivt64 --shards $(DEMO)/shards-all/argoverse2/train \
+		--epochs $(DEMO_FINETUNE_EPOCHS) --batch-size 16 --out $(DEMO_RUNS)/finetune-scratch > /dev/null
+	$(BIN)/sp-train predict $(DEMO_RUNS)/finetune-pretrained --shards $(DEMO)/shards-all/argoverse2/val \
+		--out $(DEMO_RUNS)/predictions.parquet --png-dir $(DEMO_RUNS)/predictions --png-limit 4
+	$(BIN)/sp-train eval $(DEMO_RUNS)/finetune-pretrained $(DEMO_RUNS)/finetune-scratch \
+		--shards $(DEMO)/shards-all/argoverse2/val --out $(DEMO_RUNS)/eval.json --no-progress
+	@echo "demo: runs, PNGs and eval.json are in $(DEMO_RUNS)/; shard statistics in $(DEMO)/stats.md"
 
 demo-shards:
 	$(BIN)/sp-convert sample argoverse2 --out $(DEMO)/native/argoverse2 --scenarios 48 --seed 0
@@ -54,6 +75,9 @@ demo-shards:
 	$(BIN)/sp-convert argoverse2 $(DEMO)/native/argoverse2 --out $(DEMO)/shards --shard-size 16 --workers 2
 	$(BIN)/sp-convert argoverse1 $(DEMO)/native/argoverse1/train --map-dir $(DEMO)/native/argoverse1/maps --out $(DEMO)/shards --shard-size 16
 	$(BIN)/sp-convert waymo $(DEMO)/native/waymo/training --out $(DEMO)/shards --shard-size 16
+	# fine-tuning and evaluation shards keep every track (the complete-track filter is for pre-training)
+	$(BIN)/sp-convert argoverse2 $(DEMO)/native/argoverse2 --out $(DEMO)/shards-all --shard-size 16 --workers 2 \
+		--tracks all
 
 pretrain:
 	@if [ "$(SHARDS)" = "$(DEMO_TRAIN_SHARDS)" ] && [ ! -f $(DEMO)/shards/waymo/training/manifest.json ]; then \
@@ -71,6 +95,7 @@ bench:
 	$(BIN)/python bench/convert_waymo.py
 	$(BIN)/python bench/codec.py
 	$(BIN)/python bench/stream.py --scenarios 2000 --shard-size 100
+	$(BIN)/python bench/pretrain_step.py
 
 clean-demo:
 	rm -rf $(DEMO)

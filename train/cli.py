@@ -222,7 +222,7 @@ def predict(
 @app.command("show-reconstruction")
 def show_reconstruction(
     run: Annotated[Path, typer.Argument(help="A pre-training run folder.")],
-    scenario: Annotated[str, typer.Option(help="Scenario id to draw.")],
+    scenario: Annotated[str | None, typer.Option(help="Scenario id to draw (default: the first one).")] = None,
     out: Annotated[Path, typer.Option(help="PNG to write.")] = Path("reconstruction.png"),
     shards: Annotated[list[str] | None, typer.Option(
         "--shards", help="Where to find the scenario (default: the run's own shard sets).")] = None,
@@ -232,7 +232,8 @@ def show_reconstruction(
     from .show_reconstruction import draw, find_scenario, reconstruction_pair
 
     sources = list(shards) if shards else config_from_run(run).shards
-    pair, recon, truth = reconstruction_pair(run, find_scenario(sources, scenario))
+    pair, recon, truth = reconstruction_pair(run, find_scenario(sources, scenario, history=None if scenario else
+                                                                config_from_run(run).backbone().history_steps))
     error = float(np.linalg.norm(recon - truth, axis=-1).mean())
     typer.echo(f"wrote {draw(pair, recon, out)} ({len(recon)} agents, mean reconstruction error {error:.2f} m)")
 

@@ -24,12 +24,15 @@ from .stream import ShardStream
 from .views import WindowPair, draw_window_starts, pair_at
 
 
-def find_scenario(shards: list[str], scenario_id: str) -> Scenario:
-    """The scenario with this id in the shard sets (local or remote), or an error listing a few ids."""
+def find_scenario(shards: list[str], scenario_id: str | None, history: int | None = None) -> Scenario:
+    """The scenario with this id in the shard sets (local or remote), or an error listing a few ids. Without an
+    id: the first scenario long enough for two windows of `history` steps."""
     stream = ShardStream(shards, shuffle_buffer=1)
     seen: list[str] = []
     for scenario in stream:
         if scenario.scenario_id == scenario_id:
+            return scenario
+        if scenario_id is None and (history is None or scenario.num_native_steps >= 2 * history):
             return scenario
         if len(seen) < 5:
             seen.append(scenario.scenario_id)
