@@ -54,13 +54,13 @@ demo: demo-shards
 	$(BIN)/sp-shards stats $(DEMO)/shards --md $(DEMO)/stats.md --png-dir $(DEMO)/stats > /dev/null
 	rm -rf $(DEMO_RUNS)
 	$(BIN)/sp-train pretrain --model hivt64 $(foreach s,$(DEMO_TRAIN_SHARDS),--shards $(s)) \
-		--epochs $(DEMO_PRETRAIN_EPOCHS) --batch-size 16 --out $(DEMO_RUNS)/pretrain > /dev/null
+		--epochs $(DEMO_PRETRAIN_EPOCHS) --batch-size 16 --log-every 1 --out $(DEMO_RUNS)/pretrain > /dev/null
 	$(BIN)/sp-train show-reconstruction $(DEMO_RUNS)/pretrain --out $(DEMO_RUNS)/reconstruction.png
 	$(BIN)/sp-train export-encoder $(DEMO_RUNS)/pretrain --out $(DEMO_RUNS)/encoder.pt
 	$(BIN)/sp-train finetune --init $(DEMO_RUNS)/encoder.pt --shards $(DEMO)/shards-all/argoverse2/train \
-		--epochs $(DEMO_FINETUNE_EPOCHS) --batch-size 16 --out $(DEMO_RUNS)/finetune-pretrained > /dev/null
+		--epochs $(DEMO_FINETUNE_EPOCHS) --batch-size 16 --log-every 1 --out $(DEMO_RUNS)/finetune-pretrained > /dev/null
 	$(BIN)/sp-train finetune --model hivt64 --shards $(DEMO)/shards-all/argoverse2/train \
-		--epochs $(DEMO_FINETUNE_EPOCHS) --batch-size 16 --out $(DEMO_RUNS)/finetune-scratch > /dev/null
+		--epochs $(DEMO_FINETUNE_EPOCHS) --batch-size 16 --log-every 1 --out $(DEMO_RUNS)/finetune-scratch > /dev/null
 	$(BIN)/sp-train predict $(DEMO_RUNS)/finetune-pretrained --shards $(DEMO)/shards-all/argoverse2/val \
 		--out $(DEMO_RUNS)/predictions.parquet --png-dir $(DEMO_RUNS)/predictions --png-limit 4
 	$(BIN)/sp-train eval $(DEMO_RUNS)/finetune-pretrained $(DEMO_RUNS)/finetune-scratch \
