@@ -27,6 +27,22 @@ class DecodeError(ValueError):
     """A sample's bytes are not a valid schema record."""
 
 
+_blosc2 = None
+
+
+def _blosc2_single_threaded():  # noqa: ANN202 - the blosc2 module
+    """blosc2, set to one thread: our arrays are small (tens of KB), and measured here its default of one thread per
+    core made decoding 25% slower (thread hand-off costs more than it saves) and oversubscribes DataLoader and
+    converter workers."""
+    global _blosc2
+    if _blosc2 is None:
+        import blosc2
+
+        blosc2.set_nthreads(1)
+        _blosc2 = blosc2
+    return _blosc2
+
+
 def _compress(data: bytes, codec: str, typesize: int) -> bytes:
     if codec == "none":
         return data
@@ -35,26 +51,10 @@ def _compress(data: bytes, codec: str, typesize: int) -> bytes:
 
         return zstandard.ZstdCompressor(level=3).compress(data)
     if codec == "blosc2-zstd":
-        import blosc2
-
+        blosc2 = _blosc2_single_threaded()
         return blosc2.compress(data, typesize=typesize, clevel=1, filter=blosc2.Filter.SHUFFLE,
                                codec=blosc2.Codec.ZSTD)
     raise ValueError(f"unknown codec {codec!r}; known: {', '.join(CODECS)}")
-
-
-_blosc2 = None
-
-
-def _blosc2_single_threaded():  # noqa: ANN202 - the blosc2 module
-    """blosc2, set to one thread: our arrays are small (tens of KB), and measured here its default of one thread per
-    core made decoding 25% slower (thread hand-off costs more than it saves) and oversubscribes DataLoader workers."""
-    global _blosc2
-    if _blosc2 is None:
-        import blosc2
-
-        blosc2.set_nthreads(1)
-        _blosc2 = blosc2
-    return _blosc2
 
 
 def _decompress(data: bytes, codec: str) -> bytes:
