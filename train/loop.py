@@ -3,9 +3,11 @@
 One item per scenario flows through the loader (a `SkippedScenario` stands in for one that gave nothing to train
 on), and the loader's batch size is the stream's, so every batch is exactly one chunk of the rank's sample order
 and the number of scenarios consumed — the stream state a checkpoint stores — is exact even when scenarios are
-skipped or DataLoader workers run ahead. Under DDP all ranks agree each step (one small all-reduce) on whether to
-go on and whether every rank has something to train on, so an empty batch or a rank that ends early
-(`--skip-corrupt`) never hangs a collective: all ranks skip the step or all stop.
+skipped or DataLoader workers run ahead. Under DDP every rank runs exactly `total_steps` optimizer steps (an epoch
+that ends early on one rank, e.g. after `--skip-corrupt` skipped a shard, rolls into the next epoch), so the
+collectives inside forward and backward always pair up; and all ranks agree each step (one small all-reduce)
+on whether every rank has something to train on and whether to go on, so they skip a batch without pairs
+together and stay on the same batch index.
 """
 
 from __future__ import annotations

@@ -166,3 +166,47 @@ def test_show_reconstruction_png_and_frame_roundtrip(shards: str, tmp_path: Path
     assert "mean reconstruction error" in result.output
     missing = CliRunner().invoke(app, ["show-reconstruction", str(run), "--scenario", "nope", "--out", str(out)])
     assert missing.exit_code != 0 and "is not in" in str(missing.exception)
+
+
+def _ddp_rank_uneven(rank: int, world: int, port: int, sources: list[str], out: str) -> None:
+    os.environ.update(RANK=str(rank), LOCAL_RANK=str(rank), WORLD_SIZE=str(world), MASTER_ADDR="127.0.0.1",
+                      MASTER_PORT=str(port))
+    torch.set_num_threads(1)
+    register("tiny", TinyBackbone, {"tiny10": {"history_steps": 10, "embed_dim": 16}})
+    summary = pretrain(PretrainConfig(shards=sources, out=out, model="tiny10", history_steps=30, epochs=1,
+                                      batch_size=1, workers=0, device="cpu", seed=1, skip_corrupt=True,
+                                      checkpoint_every=100), progress=False)
+    Path(out, f"rank{rank}.json").write_text(json.dumps(summary))
+
+
+def test_ddp_ranks_with_skipped_batches_and_a_corrupt_shard_stay_in_step(shards: str, tmp_path: Path) -> None:
+    """AV2 test-split scenarios (50 steps) cannot hold two 30-step windows, so some batches of one rank have nothing
+    to train on; a corrupt shard (skipped) makes the ranks' epochs uneven. Both ranks must still finish (every
+    collective paired), with the same number of steps, the whole schedule."""
+    import shutil
+
+    corrupt = tmp_path / "shards"
+    shutil.copytree(shards, corrupt)
+    manifest = next(corrupt.rglob("manifest.json"))
+    shard = manifest.parent / json.loads(manifest.read_text())["shards"][0]["path"]
+    data = bytearray(shard.read_bytes())
+    data[len(data) // 2] ^= 0xFF  # sha256 mismatch: the shard's 3 scenarios are skipped on whichever rank
+    shard.write_bytes(bytes(data))
+    write_sample(tmp_path / "raw" / "test", 6, seed=40, split="test", progress=False)
+    items = discover(tmp_path / "raw" / "test")["test"]
+    convert_split(items, tmp_path / "test-shards", "test", ConvertConfig("argoverse2", shard_size=3,
+                                                                         track_filter="all"), progress=False)
+    out = tmp_path / "ddp"
+    context = mp.start_processes(_ddp_rank_uneven, args=(2, _free_port(), [str(corrupt), str(tmp_path / "test-shards")],
+                                                         str(out)), nprocs=2, join=False, start_method="spawn")
+    deadline_s = 180
+    for _ in range(deadline_s):
+        if context.join(timeout=1):
+            break
+    else:
+        for process in context.processes:
+            process.kill()
+        pytest.fail(f"DDP ranks did not finish within {deadline_s} s (a collective hung)")
+    ranks = [json.loads((out / f"rank{r}.json").read_text()) for r in range(2)]
+    assert ranks[0]["steps"] == ranks[1]["steps"] == ranks[0]["total_steps"]
+    assert sum(r["skipped"].get("too short for two windows", 0) for r in ranks) > 0
