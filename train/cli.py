@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 from typing import Annotated
 
@@ -14,6 +15,11 @@ app = typer.Typer(help=__doc__, no_args_is_help=True, add_completion=False)
 ModelOptions = Annotated[list[str] | None, typer.Option(
     "--model-option", help="Backbone constructor option KEY=VALUE, repeatable (e.g. lane_spacing_m=5, dropout=0.0); "
     "values are read as JSON when they parse, else as strings.")]
+
+
+def _is_main_process() -> bool:
+    """Rank 0 under torchrun (or a plain single process): the one that prints."""
+    return os.environ.get("RANK", "0") == "0"
 
 
 def parse_model_options(items: list[str] | None) -> dict:
@@ -101,7 +107,8 @@ def pretrain(
             raise typer.BadParameter(f"{config.out} already holds a run; use --resume {config.out} or another --out",
                                      param_hint="--out")
     summary = run_pretrain(config, resume=resume, stop_after_steps=stop_after_steps, progress=progress)
-    typer.echo(json.dumps(summary, indent=2))
+    if _is_main_process():
+        typer.echo(json.dumps(summary, indent=2))
 
 
 @app.command("export-encoder")
@@ -170,7 +177,8 @@ def finetune(
             raise typer.BadParameter(f"{config.out} already holds a run; use --resume {config.out} or another --out",
                                      param_hint="--out")
     summary = run_finetune(config, resume=resume, progress=progress)
-    typer.echo(json.dumps(summary, indent=2))
+    if _is_main_process():
+        typer.echo(json.dumps(summary, indent=2))
 
 
 @app.command("eval")
