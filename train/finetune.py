@@ -57,10 +57,7 @@ class FinetuneConfig:
     model_options: dict[str, Any] = field(default_factory=dict)
 
     def settings(self) -> LoopSettings:
-        return LoopSettings(epochs=self.epochs, max_steps=self.max_steps, batch_size=self.batch_size, lr=self.lr,
-                            weight_decay=self.weight_decay, warmup_steps=self.warmup_steps, workers=self.workers,
-                            checkpoint_every=self.checkpoint_every, log_every=self.log_every, seed=self.seed,
-                            name="finetune")
+        return LoopSettings.of(self, "finetune")
 
 
 def future_steps_of(scenario: Scenario) -> int:

@@ -12,6 +12,7 @@ together and stay on the same batch index.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from collections import Counter
@@ -84,6 +85,12 @@ class LoopSettings:
     log_every: int
     seed: int
     name: str  # progress bar label and the config's "command"
+
+    @classmethod
+    def of(cls, config: Any, name: str) -> LoopSettings:
+        """The loop's settings from a run config that has fields of the same names (pretrain, finetune)."""
+        names = [f.name for f in dataclasses.fields(cls) if f.name != "name"]
+        return cls(**{n: getattr(config, n) for n in names}, name=name)
 
 
 def _rng_state() -> dict[str, torch.Tensor]:

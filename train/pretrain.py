@@ -59,10 +59,7 @@ class PretrainConfig:
         return build(self.model, **options)
 
     def settings(self) -> LoopSettings:
-        return LoopSettings(epochs=self.epochs, max_steps=self.max_steps, batch_size=self.batch_size, lr=self.lr,
-                            weight_decay=self.weight_decay, warmup_steps=self.warmup_steps, workers=self.workers,
-                            checkpoint_every=self.checkpoint_every, log_every=self.log_every, seed=self.seed,
-                            name="pretrain")
+        return LoopSettings.of(self, "pretrain")
 
     def wrapper(self, backbone: Backbone) -> SmartPretrain:
         return SmartPretrain(backbone, tau=self.tau, lam=self.lam, use_tcl=self.tcl, use_trl=self.trl,
