@@ -40,7 +40,9 @@ def _filesystem(url: str):  # noqa: ANN202 - an fsspec filesystem; fsspec is opt
         raise RemoteError(f"{url}: reading {scheme} URLs needs fsspec and {FSSPEC_SCHEMES[scheme]} "
                           f"(pip install fsspec {FSSPEC_SCHEMES[scheme]})") from exc
     try:
-        return fsspec.filesystem(scheme[:-3])
+        # No listings cache: a reader that looked at a prefix before its manifest was published (manifest last)
+        # must see it on the next look; the cache would hide it for the life of the process.
+        return fsspec.filesystem(scheme[:-3], use_listings_cache=False)
     except (ImportError, ValueError) as exc:
         raise RemoteError(f"{url}: reading {scheme} URLs needs {FSSPEC_SCHEMES[scheme]} "
                           f"(pip install {FSSPEC_SCHEMES[scheme]}): {exc}") from exc
