@@ -115,13 +115,21 @@ def pretrain(
 def export_encoder(
     run: Annotated[Path, typer.Argument(help="A pre-training run folder or one of its checkpoint files.")],
     out: Annotated[Path, typer.Option(help="Where to write the encoder weights.")] = Path("encoder.pt"),
-    branch: Annotated[str, typer.Option(help="momentum (default, as the official code) or online.")] = "momentum",
+    branch: Annotated[str, typer.Option(
+        help="momentum (the official code's choice), online, or auto: momentum unless the EMA still holds more "
+        "than half of its random initialisation (short runs), then online.")] = "auto",
 ) -> None:
     """Write the pre-trained encoder weights (a plain state dict + what model they belong to) for fine-tuning."""
     from .export import export_encoder as do_export
+    from .export import read_encoder
 
     path = do_export(run, out, branch)
-    typer.echo(f"wrote {path}")
+    payload = read_encoder(path)
+    weight = payload["ema_init_weight"]
+    typer.echo(f"wrote {path}: {payload['branch']} encoder of step {payload['step']} (the momentum encoder still "
+               f"holds {weight:.0%} of its initialisation)")
+    if payload["branch"] == "momentum" and weight > 0.5:
+        typer.echo("warning: that momentum encoder is mostly random; train longer or export --branch online", err=True)
 
 
 @app.command()

@@ -15,22 +15,46 @@ import torch
 from torch import nn
 
 from .backbones import Backbone
+from .momentum import momentum_at
 from .run_folder import RunFolder, load_checkpoint
 
 ENCODER_FORMAT = "smartpretrain.encoder"
+# `branch="auto"` takes the momentum encoder unless more than this share of it is still its random initialisation.
+MAX_INIT_WEIGHT = 0.5
 
 
-def export_encoder(run: Path | str, out: Path | str, branch: str = "momentum") -> Path:
+def ema_init_weight(steps: int, total_steps: int, base_momentum: float) -> float:
+    """Weight the momentum encoder still puts on its initial (random) value after `steps` EMA updates:
+    the product of m(k) for k = 1..steps. Measured (bench/pretrain_effect.py): after 50 steps of a 50-step run with
+    m0 = 0.996 it is 0.91 — such an encoder is practically random, while the online one has learned."""
+    weight = 1.0
+    for k in range(1, steps + 1):
+        weight *= momentum_at(k, total_steps, base_momentum)
+    return weight
+
+
+def choose_branch(branch: str, steps: int, total_steps: int, base_momentum: float) -> tuple[str, float]:
+    """("momentum" | "online", EMA init weight); "auto" = momentum (the official default) unless the EMA is still
+    mostly its initialisation (short runs: the demo, quick experiments)."""
+    if branch not in ("auto", "momentum", "online"):
+        raise ValueError(f"branch must be 'auto', 'momentum' or 'online', got {branch!r}")
+    weight = ema_init_weight(steps, total_steps, base_momentum)
+    if branch == "auto":
+        branch = "momentum" if weight <= MAX_INIT_WEIGHT else "online"
+    return branch, weight
+
+
+def export_encoder(run: Path | str, out: Path | str, branch: str = "auto") -> Path:
     """Write `out` from a run folder (its last checkpoint) or a checkpoint file of a pre-training run."""
     from .pretrain import config_from_run
     from .ssl import SmartPretrain
 
-    if branch not in ("momentum", "online"):
-        raise ValueError(f"branch must be 'momentum' or 'online', got {branch!r}")
     run = Path(run)
     run_dir = run if run.is_dir() else run.parent.parent
     config = config_from_run(run_dir)
     state = load_checkpoint(run)
+    total_steps = int(RunFolder(run_dir).read_config().get("total_steps", state["step"]))
+    branch, init_weight = choose_branch(branch, int(state["step"]), max(1, total_steps), config.base_momentum)
     backbone = config.backbone()
     model = SmartPretrain(backbone, tau=config.tau, lam=config.lam, use_tcl=config.tcl, use_trl=config.trl,
                           recon_loss=config.recon_loss, base_momentum=config.base_momentum)  # type: ignore[arg-type]
@@ -38,6 +62,7 @@ def export_encoder(run: Path | str, out: Path | str, branch: str = "momentum") -
     payload = {
         "format": ENCODER_FORMAT, "model": config.model, "history_steps": backbone.history_steps,
         "model_options": dict(config.model_options), "branch": branch, "step": int(state["step"]),
+        "ema_init_weight": init_weight,
         "run": str(RunFolder(run_dir).path), "state_dict": model.encoder_state_dict(branch),
     }
     out = Path(out)

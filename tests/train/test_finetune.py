@@ -58,11 +58,12 @@ def test_from_scratch_and_from_pretrained_encoder(shard_sets: dict[str, str], tm
     assert "tensors loaded" in result.output
     report = json.loads((tmp_path / "ft" / "config.json").read_text())["init_report"]
     assert report["missing"] == ["decoder.bias", "decoder.weight"] and report["unexpected"] == []
-    # lr 0: after one step the encoder still holds exactly the pre-trained (momentum) weights
+    # lr 0: after one step the encoder still holds exactly the pre-trained weights (a 2-step run: the online
+    # encoder, as export's "auto" picks when the EMA is still mostly its initialisation)
     pre = load_checkpoint(tmp_path / "pre")["model"]
     tuned = load_checkpoint(tmp_path / "ft")["model"]
     for key in ("encoder.0.weight", "encoder.2.bias"):
-        assert torch.equal(tuned[key], pre[f"momentum_backbone.{key}"]), key
+        assert torch.equal(tuned[key], pre[f"backbone.{key}"]), key
 
 
 def test_eval_matches_av2_metrics_and_predict_writes_parquet(shard_sets: dict[str, str], tmp_path: Path) -> None:

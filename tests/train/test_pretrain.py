@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 import os
 import socket
 from pathlib import Path
@@ -102,14 +103,24 @@ def test_cli_pretrain_then_export_encoder(shards: str, tmp_path: Path) -> None:
     assert json.loads((run / "config.json").read_text())["tcl"] is False
     again = runner.invoke(app, ["pretrain", "--shards", shards, "--out", str(run), "--model", "tiny10"])
     assert again.exit_code != 0 and "already holds a run" in again.output
+    checkpoint = load_checkpoint(run)["model"]
+    # 2 EMA steps of 0.996 -> 1: the momentum encoder still holds m(1)·m(2) of its random init, so "auto" (the
+    # default) exports the online encoder; --branch momentum still gives the momentum one, with a warning
+    m = [1 - (1 - 0.996) * (math.cos(math.pi * k / 2) + 1) / 2 for k in (1, 2)]
+    momentum_out = tmp_path / "momentum.pt"
+    result = runner.invoke(app, ["export-encoder", str(run), "--out", str(momentum_out), "--branch", "momentum"])
+    assert result.exit_code == 0 and "mostly random" in result.output
+    momentum_payload = read_encoder(momentum_out)
+    assert momentum_payload["ema_init_weight"] == pytest.approx(m[0] * m[1], rel=1e-12)
+    for key, value in momentum_payload["state_dict"].items():
+        assert torch.equal(value, checkpoint[f"momentum_backbone.{key}"]), key
     out = tmp_path / "encoder.pt"
     result = runner.invoke(app, ["export-encoder", str(run), "--out", str(out)])
     assert result.exit_code == 0, result.output
     payload = read_encoder(out)
-    assert payload["model"] == "tiny10" and payload["branch"] == "momentum"
-    checkpoint = load_checkpoint(run)["model"]
+    assert payload["model"] == "tiny10" and payload["branch"] == "online"
     for key, value in payload["state_dict"].items():
-        assert torch.equal(value, checkpoint[f"momentum_backbone.{key}"]), key
+        assert torch.equal(value, checkpoint[f"backbone.{key}"]), key
     fresh = TinyBackbone(history_steps=10, embed_dim=16)
     report = load_encoder(fresh, out)
     assert report.loaded == sorted(payload["state_dict"]) and report.unexpected == []

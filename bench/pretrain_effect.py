@@ -1,0 +1,445 @@
+"""Does SmartPretrain pre-training help? Scratch vs pre-trained HiVT-64, same fine-tune budget, several seeds.
+
+The paper's Table 3 (no pre-training / pre-training on the downstream dataset / on all three datasets) and Table 4
+(TCL only / TRL only / both), plus the effect of converting the pre-training shards with `--tracks complete` vs
+`--tracks all`, on generated data that runs on a 2-core laptop. Every pre-trained variant gets the same pre-training
+budget (steps, batch, lr); every variant, scratch included, gets the same fine-tune budget on the same labeled AV2
+set and is scored on the same AV2 validation set. A seed changes the pre-training seed (weights init, stream order,
+window draws) and the fine-tuning seed (decoder init, stream order); the data is the same for every seed, so the
+spread over seeds is the training noise the differences have to beat.
+
+Data (fixed data seeds; the validation seed is far from the training ones and disjointness of scenario ids is
+checked, not assumed):
+- pre-training mix, unlabeled: AV2 train + AV1 train + WOMD training, `Sizes.pt_per_dataset` scenarios each, converted
+  twice (`--tracks complete`, the converter's pre-training default, and `--tracks all`);
+- fine-tuning: the first `Sizes.ft` scenarios of the same AV2 train sample (the paper fine-tunes on the split it
+  pre-trained on; here with fewer labels), `--tracks all`;
+- validation: `Sizes.val` AV2 val scenarios, `--tracks all`.
+
+Sizes (default run). Measured on this 2-core machine (hivt64, `lane_spacing_m=5`, workers 0, idle machine):
+~1.2 s per pre-training step of 16 scenarios on complete-track shards (~2 s on all-track shards), ~0.7 s per
+fine-tuning step of 8 scenarios, ~15 s of start-up + evaluation per fine-tune. 3 seeds x (5 pre-trainings + 6
+fine-tunings) must fit ~60 min, so the budget is ~20 s per seed for every pre-training step and ~13 s for every
+fine-tuning step: P = 50 pre-training steps and F = 120 fine-tuning steps is ~45 min, plus ~2 min of data.
+- F = 120 steps of 8 over 160 labeled scenarios (6 epochs), lr 2e-3: measured first, HiVT's own recipe (5e-4,
+  batch 16) barely moves in 60 steps (val minFDE 19 m, worse than constant velocity), 2e-3 with batch 8 reaches a
+  training loss ~1.5 lower in the same time. A short fine-tune is also where an init can show at all.
+- P = 50 steps of 16 = 800 window pairs: a few hundred pre-training steps per variant are not affordable (15
+  pre-trainings). 400 scenarios per dataset means the all-three mix (1200) is seen less than once and AV2 alone
+  (400) twice: at this budget the data is not the limit, steps are; more scenarios would only cost generation.
+- 160 validation scenarios (~550 scored agents): the metric noise is then well below the seed-to-seed spread.
+Generation and conversion take ~2 min. `--quick` shrinks everything to a ~1-minute smoke run (numbers meaningless).
+
+The table also has a constant-velocity row (no learning) to tell "nothing learned" from "learned, init does not
+matter". Per pre-trained encoder it records the first/last pre-training losses and a collapse check: the std over
+agents of L2-normalised encoder embeddings (times sqrt(D): ~1 for spread-out embeddings, ~0 for collapse) and the
+mean pairwise cosine, on the validation agents, next to a randomly initialised encoder's.
+
+Usage: nice -n 10 .venv/bin/python bench/pretrain_effect.py [--quick] [--seeds 0 1 2] [--out DIR]
+Finished runs are cached under OUT/work-<hash of the sizes>/runs/<variant>/seed<k>/result.json; a rerun with the
+same settings skips them, so an interrupted run resumes at the unfinished variant.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import hashlib
+import json
+import math
+import shutil
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import torch
+
+REPO = Path(__file__).resolve().parent.parent
+SP_CONVERT = str(Path(sys.executable).parent / "sp-convert")
+MODEL = "hivt64"
+MODEL_OPTIONS: dict[str, Any] = {"lane_spacing_m": 5.0}
+TRAIN_SEED, VAL_SEED = 0, 900_001  # data seeds (training seeds are --seeds)
+
+
+@dataclasses.dataclass(frozen=True)
+class Sizes:
+    """Data sizes and budgets of one mode (their hash names the cache, so changing one reruns everything)."""
+
+    pt_per_dataset: int
+    ft: int
+    val: int
+    pretrain_steps: int
+    finetune_steps: int
+    pretrain_batch: int = 16  # scenarios; TCL's negatives are the batch's agents, so not smaller
+    finetune_batch: int = 8  # more, smaller steps learn more per second in a short budget
+    pretrain_lr: float = 1e-3
+    finetune_lr: float = 2e-3  # HiVT's 5e-4 is for 64 epochs; measured: 2e-3 learns far faster in ~100 steps
+    main_tracks: str = "complete"
+
+    def key(self) -> str:
+        return hashlib.sha256(json.dumps(dataclasses.asdict(self), sort_keys=True).encode()).hexdigest()[:10]
+
+
+FULL = Sizes(pt_per_dataset=400, ft=160, val=160, pretrain_steps=50, finetune_steps=120)
+QUICK = Sizes(pt_per_dataset=48, ft=32, val=32, pretrain_steps=6, finetune_steps=6)
+
+
+@dataclasses.dataclass(frozen=True)
+class Variant:
+    """One row: no pre-training, or pre-training on `sources` shards converted with `tracks`, with TCL/TRL."""
+
+    name: str
+    sources: tuple[str, ...] = ()
+    tracks: str = "complete"
+    tcl: bool = True
+    trl: bool = True
+
+    @property
+    def pretrained(self) -> bool:
+        return bool(self.sources)
+
+
+ALL3 = ("argoverse2", "argoverse1", "waymo")
+
+
+def variants(main_tracks: str) -> list[Variant]:
+    other = "all" if main_tracks == "complete" else "complete"
+    return [
+        Variant("scratch"),
+        Variant("pt AV2 only", ("argoverse2",), main_tracks),
+        Variant("pt all three", ALL3, main_tracks),
+        Variant("pt all three, TCL only", ALL3, main_tracks, trl=False),
+        Variant("pt all three, TRL only", ALL3, main_tracks, tcl=False),
+        Variant(f"pt all three, --tracks {other}", ALL3, other),
+    ]
+
+
+def slug(name: str) -> str:
+    """Folder-safe name: "pt all three, --tracks all" → "pt-all-three-tracks-all"."""
+    return "-".join("".join(c if c.isalnum() else " " for c in name.lower()).split())
+
+
+# --- data ------------------------------------------------------------------------------------------------------
+
+
+def sh(*args: str) -> None:
+    """Run a CLI step quietly; show its output only when it fails (why: the converter's bars flood the log)."""
+    done = subprocess.run(list(args), capture_output=True, text=True)
+    if done.returncode != 0:
+        raise RuntimeError(f"{' '.join(args)} failed ({done.returncode}):\n{done.stdout[-2000:]}{done.stderr[-2000:]}")
+
+
+def av2_ids(split_dir: Path) -> set[str]:
+    return {p.name for p in split_dir.iterdir() if p.is_dir()}
+
+
+def make_data(root: Path, sizes: Sizes) -> dict[str, Any]:
+    """Generate and convert every set once (a `done.json` marks it finished); returns shard paths and id checks."""
+    marker = root / "done.json"
+    if marker.is_file():
+        return json.loads(marker.read_text())
+    if root.exists():
+        shutil.rmtree(root)
+    t0 = time.time()
+    native = root / "native"
+    n = str(sizes.pt_per_dataset)
+    sh(SP_CONVERT, "sample", "argoverse2", "--out", str(native / "pt-av2"), "--scenarios", n, "--seed", str(TRAIN_SEED))
+    sh(SP_CONVERT, "sample", "argoverse1", "--out", str(native / "pt-av1"), "--scenarios", n, "--seed", str(TRAIN_SEED))
+    sh(SP_CONVERT, "sample", "waymo", "--out", str(native / "pt-womd"), "--scenarios", n, "--seed", str(TRAIN_SEED))
+    # the labeled set: the first FT scenarios of the same AV2 sample (scenario i depends only on (seed, i))
+    sh(SP_CONVERT, "sample", "argoverse2", "--out", str(native / "ft-av2"), "--scenarios", str(sizes.ft),
+       "--seed", str(TRAIN_SEED))
+    sh(SP_CONVERT, "sample", "argoverse2", "--out", str(native / "val-av2"), "--scenarios", str(sizes.val),
+       "--seed", str(VAL_SEED), "--split", "val")
+    pt_ids, ft_ids = av2_ids(native / "pt-av2" / "train"), av2_ids(native / "ft-av2" / "train")
+    val_ids = av2_ids(native / "val-av2" / "val")
+    checks = {"pt_av2": len(pt_ids), "ft": len(ft_ids), "val": len(val_ids),
+              "ft_subset_of_pt": ft_ids <= pt_ids, "val_shared_with_train": len(val_ids & (pt_ids | ft_ids))}
+    if checks["val_shared_with_train"] or not checks["ft_subset_of_pt"] or len(val_ids) != sizes.val:
+        raise RuntimeError(f"data split check failed: {checks}")
+    shards: dict[str, Any] = {}
+    common = ["--shard-size", "64", "-q"]
+    for tracks in ("complete", "all"):
+        out = root / f"shards-{tracks}"
+        sh(SP_CONVERT, "argoverse2", str(native / "pt-av2" / "train"), "--out", str(out), "--tracks", tracks,
+           "--workers", "2", *common)
+        sh(SP_CONVERT, "argoverse1", str(native / "pt-av1" / "train"), "--map-dir", str(native / "pt-av1" / "maps"),
+           "--out", str(out), "--tracks", tracks, *common)
+        sh(SP_CONVERT, "waymo", str(native / "pt-womd" / "training"), "--out", str(out), "--tracks", tracks, *common)
+        shards[tracks] = {"argoverse2": str(out / "argoverse2" / "train"),
+                          "argoverse1": str(out / "argoverse1" / "train"), "waymo": str(out / "waymo" / "training")}
+    labeled = root / "shards-labeled"
+    sh(SP_CONVERT, "argoverse2", str(native / "ft-av2" / "train"), "--out", str(labeled), "--tracks", "all", *common)
+    sh(SP_CONVERT, "argoverse2", str(native / "val-av2" / "val"), "--out", str(labeled), "--tracks", "all", *common)
+    info = {"pretrain": shards, "finetune": str(labeled / "argoverse2" / "train"),
+            "val": str(labeled / "argoverse2" / "val"), "checks": checks, "seconds": round(time.time() - t0, 1)}
+    marker.write_text(json.dumps(info, indent=2))
+    return info
+
+
+# --- training ----------------------------------------------------------------------------------------------------
+
+
+def csv_rows(path: Path) -> list[dict[str, str]]:
+    with path.open() as f:
+        return list(csv.DictReader(f))
+
+
+def loss_trend(metrics_csv: Path) -> dict[str, Any]:
+    """First and last logged values of each pre-training loss (is it going down at all?)."""
+    rows = csv_rows(metrics_csv)
+    out: dict[str, Any] = {}
+    for key in ("loss", "tcl", "trl"):
+        values = [float(r[key]) for r in rows if r.get(key) not in (None, "")]
+        if values:
+            k = max(1, len(values) // 4)
+            out[key] = {"first": round(statistics.fmean(values[:k]), 4),
+                        "last": round(statistics.fmean(values[-k:]), 4)}
+    return out
+
+
+def val_scenarios(val: str, limit: int = 64) -> list:
+    from smartpretrain.train.stream import ShardStream
+
+    out = []
+    for scenario in ShardStream([val], shuffle_buffer=1):
+        out.append(scenario)
+        if len(out) == limit:
+            break
+    return out
+
+
+@torch.no_grad()
+def embedding_spread(encoder: str | None, scenarios: list, seed: int) -> dict[str, float]:
+    """Collapse check on the scored agents' encoder embeddings: sqrt(D) x mean per-dim std of the L2-normalised
+    embeddings (~1 spread out, ~0 collapsed), mean pairwise cosine, and the raw norm."""
+    from smartpretrain.train.export import load_encoder
+    from smartpretrain.train.finetune import build_backbone
+
+    torch.manual_seed(seed)
+    backbone = build_backbone(MODEL, None, 60, MODEL_OPTIONS)
+    if encoder is not None:
+        load_encoder(backbone, encoder)
+    backbone.eval()  # type: ignore[attr-defined]
+    batch = backbone.collate([backbone.featurize(s) for s in scenarios])
+    h = backbone.encode(batch)[backbone.scored(batch)]
+    z = torch.nn.functional.normalize(h, dim=-1)
+    cos = z @ z.T
+    n = z.shape[0]
+    off = (cos.sum() - cos.diagonal().sum()) / max(n * (n - 1), 1)
+    return {"agents": n, "std_normalised_x_sqrtD": round(float(z.std(dim=0).mean() * math.sqrt(z.shape[1])), 4),
+            "mean_pairwise_cos": round(float(off), 4), "mean_norm": round(float(h.norm(dim=-1).mean()), 4)}
+
+
+def constant_velocity(val: str) -> dict[str, float]:
+    """minADE/minFDE/MR of a constant-velocity extrapolation of the last observed displacement (no learning)."""
+    from smartpretrain.train.finetune import build_backbone
+    from smartpretrain.train.metrics import ForecastMetrics
+    from smartpretrain.train.stream import ShardStream
+
+    backbone = build_backbone(MODEL, None, 60, MODEL_OPTIONS)
+    metrics = ForecastMetrics(ks=(6,))
+    for scenario in ShardStream([val], shuffle_buffer=1):
+        batch = backbone.collate([backbone.featurize(scenario)])
+        truth, valid = backbone.targets(batch)
+        keep = backbone.scored(batch) & valid.any(dim=1)
+        v = batch.x[:, -1]  # scene-frame displacement per step at the current step
+        cos, sin = batch.heading.cos(), batch.heading.sin()
+        local = torch.stack([cos * v[:, 0] + sin * v[:, 1], -sin * v[:, 0] + cos * v[:, 1]], dim=-1)
+        steps = torch.arange(1, truth.shape[1] + 1, dtype=local.dtype)
+        pred = (local[:, None, :] * steps[None, :, None])[:, None].expand(-1, 6, -1, -1)
+        metrics.update(pred[keep], torch.full((int(keep.sum()), 6), 1 / 6), truth[keep], valid[keep])
+    return metrics.compute()
+
+
+def run_variant(variant: Variant, seed: int, sizes: Sizes, data: dict[str, Any], root: Path,
+                probe: list, branch: str = "momentum") -> dict[str, Any]:
+    """Pre-train (if any), export the `branch` encoder, fine-tune, evaluate; cached in result.json."""
+    from smartpretrain.train.evaluate import evaluate
+    from smartpretrain.train.export import export_encoder
+    from smartpretrain.train.finetune import FinetuneConfig, finetune
+    from smartpretrain.train.pretrain import PretrainConfig, pretrain
+
+    folder = root / slug(variant.name) / f"seed{seed}"
+    result_file = folder / "result.json"
+    if result_file.is_file():
+        return json.loads(result_file.read_text())
+    if folder.exists():
+        shutil.rmtree(folder)  # an unfinished earlier attempt: redo it whole
+    folder.mkdir(parents=True)
+    result: dict[str, Any] = {"variant": variant.name, "seed": seed, "spec": dataclasses.asdict(variant)}
+    encoder = None
+    t0 = time.time()
+    if variant.pretrained:
+        shards = [data["pretrain"][variant.tracks][s] for s in variant.sources]
+        config = PretrainConfig(shards=shards, out=str(folder / "pretrain"), model=MODEL,
+                                max_steps=sizes.pretrain_steps, batch_size=sizes.pretrain_batch, lr=sizes.pretrain_lr,
+                                tcl=variant.tcl, trl=variant.trl, seed=seed, workers=0, log_every=5,
+                                checkpoint_every=10**9, model_options=dict(MODEL_OPTIONS))
+        summary = pretrain(config, progress=False)
+        encoder = str(export_encoder(folder / "pretrain", folder / "encoder.pt", branch))
+        result["pretrain"] = {"steps": summary.get("steps"), "seconds": round(time.time() - t0, 1),
+                              "losses": loss_trend(folder / "pretrain" / "metrics.csv")}
+        result["embedding_spread"] = embedding_spread(encoder, probe, seed)
+        shutil.rmtree(folder / "pretrain" / "checkpoints", ignore_errors=True)  # the encoder file is what we keep
+    t1 = time.time()
+    ft = FinetuneConfig(shards=[data["finetune"]], out=str(folder / "finetune"), model=MODEL, init=encoder,
+                        max_steps=sizes.finetune_steps, batch_size=sizes.finetune_batch, lr=sizes.finetune_lr,
+                        seed=seed, workers=0, log_every=5, checkpoint_every=10**9, model_options=dict(MODEL_OPTIONS))
+    summary = finetune(ft, progress=False)
+    rows = csv_rows(folder / "finetune" / "metrics.csv")
+    result["finetune"] = {"steps": summary.get("steps"), "seconds": round(time.time() - t1, 1),
+                          "loss_first": float(rows[0]["loss"]), "loss_last": float(rows[-1]["loss"]),
+                          "init": summary.get("init")}
+    result["val"] = evaluate(folder / "finetune", [data["val"]], progress=False)[data["val"]]
+    result["seconds"] = round(time.time() - t0, 1)
+    result_file.write_text(json.dumps(result, indent=2))
+    return result
+
+
+# --- report ------------------------------------------------------------------------------------------------------
+
+METRICS = ("minADE@6", "minFDE@6", "MR@6")
+
+
+def mean_std(values: list[float]) -> tuple[float, float]:
+    return statistics.fmean(values), (statistics.stdev(values) if len(values) > 1 else float("nan"))
+
+
+def summarise(results: list[dict[str, Any]], order: list[str], cv: dict[str, float]) -> dict[str, Any]:
+    """Per variant: mean/std of each metric over seeds, and minFDE's relative change vs scratch (of the means,
+    and paired per seed: the same seed's scratch run, whose data order matches)."""
+    by: dict[str, list[dict[str, Any]]] = {}
+    for r in results:
+        by.setdefault(r["variant"], []).append(r)
+    scratch = {r["seed"]: r["val"]["minFDE@6"] for r in by.get("scratch", [])}
+    base = statistics.fmean(scratch.values()) if scratch else float("nan")
+    rows: dict[str, Any] = {}
+    for name in order:
+        runs = sorted(by.get(name, []), key=lambda r: r["seed"])
+        if not runs:
+            continue
+        row: dict[str, Any] = {"seeds": [r["seed"] for r in runs]}
+        for m in METRICS:
+            row[m] = mean_std([r["val"][m] for r in runs])
+        row["minFDE_change_vs_scratch"] = row["minFDE@6"][0] / base - 1.0 if scratch else float("nan")
+        paired = [r["val"]["minFDE@6"] / scratch[r["seed"]] - 1.0 for r in runs if r["seed"] in scratch]
+        row["minFDE_change_paired"] = mean_std(paired) if paired else (float("nan"), float("nan"))
+        if runs[0].get("pretrain"):
+            row["pretrain_losses_seed0"] = runs[0]["pretrain"]["losses"]
+            row["embedding_spread_seed0"] = runs[0]["embedding_spread"]
+        row["finetune_loss_last"] = mean_std([r["finetune"]["loss_last"] for r in runs])
+        rows[name] = row
+    return {"variants": rows, "constant_velocity": {m: cv[m] for m in METRICS}}
+
+
+def fmt(pair: tuple[float, float], digits: int = 3) -> str:
+    mean, std = pair
+    return f"{mean:.{digits}f} ± {std:.{digits}f}" if not math.isnan(std) else f"{mean:.{digits}f}"
+
+
+def markdown(summary: dict[str, Any], meta: dict[str, Any]) -> str:
+    lines = [f"# Pre-training effect (HiVT-64, generated data, {meta['mode']} mode, "
+             f"{meta.get('encoder_branch', 'momentum')} encoder)", "",
+             f"Sizes: {json.dumps(meta['sizes'])}; seeds {meta['seeds']}; model_options {json.dumps(MODEL_OPTIONS)}.",
+             "", "| variant | seeds | minADE@6 | minFDE@6 | MR@6 | minFDE vs scratch (means) | paired per seed |",
+             "|---|---|---|---|---|---|---|"]
+    for name, row in summary["variants"].items():
+        change = row["minFDE_change_vs_scratch"]
+        paired = row["minFDE_change_paired"]
+        lines.append(f"| {name} | {len(row['seeds'])} | {fmt(row['minADE@6'])} | {fmt(row['minFDE@6'])} | "
+                     f"{fmt(row['MR@6'])} | {change * 100:+.1f}% | "
+                     f"{fmt((paired[0] * 100, paired[1] * 100), 1)}% |")
+    cv = summary["constant_velocity"]
+    lines.append(f"| constant velocity (no learning) | - | {cv['minADE@6']:.3f} | {cv['minFDE@6']:.3f} | "
+                 f"{cv['MR@6']:.3f} | | |")
+    lines += ["", "Pre-training losses (seed 0, mean of the first / last quarter of the logged steps) and the collapse "
+              "check (sqrt(D) x std of normalised embeddings over validation agents; ~1 spread, ~0 collapsed):", "",
+              "| variant | loss | TCL | TRL | spread | mean cos |", "|---|---|---|---|---|---|"]
+    if "random_encoder_spread" in meta:
+        s = meta["random_encoder_spread"]
+        lines.append(f"| random init | | | | {s['std_normalised_x_sqrtD']:.3f} | {s['mean_pairwise_cos']:.3f} |")
+    for name, row in summary["variants"].items():
+        if "pretrain_losses_seed0" not in row:
+            continue
+        los, s = row["pretrain_losses_seed0"], row["embedding_spread_seed0"]
+        cells = ["off" if k not in los or los[k]["first"] == los[k]["last"] == 0.0
+                 else f"{los[k]['first']:.2f} → {los[k]['last']:.2f}" for k in ("loss", "tcl", "trl")]
+        lines.append(f"| {name} | {' | '.join(cells)} | {s['std_normalised_x_sqrtD']:.3f} | "
+                     f"{s['mean_pairwise_cos']:.3f} |")
+    lines += ["", f"Wall time: {meta['wall_s']:.0f} s ({meta['machine']})."]
+    return "\n".join(lines) + "\n"
+
+
+def write_report(out: Path, results: list[dict[str, Any]], meta: dict[str, Any], cv: dict[str, float],
+                 sizes: Sizes, t0: float) -> str:
+    """results.json + results.md from the runs so far; returns the Markdown."""
+    meta = {**meta, "wall_s": time.time() - t0, "runs_done": len(results)}
+    summary = summarise(results, [v.name for v in variants(sizes.main_tracks)], cv)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "results.json").write_text(json.dumps({"meta": meta, **summary, "runs": results}, indent=2))
+    text = markdown(summary, meta)
+    (out / "results.md").write_text(text)
+    return text
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        description="Scratch vs SmartPretrain-pre-trained HiVT-64 fine-tuned on generated AV2 with the same budget: "
+                    "pre-training on AV2 only / all three formats, TCL only / TRL only, --tracks complete vs all. "
+                    "Default: the evidence run (~1 h on 2 cores); --quick: a few-minute smoke run. Writes "
+                    "OUT/results.json and OUT/results.md; finished runs are cached under OUT/runs.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser.add_argument("--quick", action="store_true", help="tiny data and budgets (smoke test; numbers meaningless)")
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2],
+                        help="training seeds (each sets the pre-train and fine-tune seed)")
+    parser.add_argument("--out", type=Path, default=None,
+                        help="output folder (default bench/out/pretrain_effect, or bench/out/pretrain_effect-quick)")
+    parser.add_argument("--branch", choices=("auto", "momentum", "online"), default="auto",
+                        help="encoder branch to fine-tune from (as `sp-train export-encoder`: auto = momentum unless "
+                             "the EMA is still mostly its random init, which at 50 steps it is (~91%%) -> online)")
+    parser.add_argument("--only", nargs="+", default=None, help="run only these variants (slugs, e.g. scratch)")
+    args = parser.parse_args(argv)
+    sizes = QUICK if args.quick else FULL
+    out = args.out or REPO / "bench" / "out" / ("pretrain_effect-quick" if args.quick else "pretrain_effect")
+    # "auto" resolves to online at these budgets (the EMA keeps ~91% of its init after 50 steps): same cache
+    branch = "online" if args.branch == "auto" else args.branch
+    work = out / (f"work-{sizes.key()}" + ("" if branch == "momentum" else f"-{branch}"))
+    t0 = time.time()
+    data = make_data(work / "data", sizes)
+    print(f"data ready ({data['seconds']} s when made): {json.dumps(data['checks'])}", flush=True)
+    probe = val_scenarios(data["val"])
+    todo = variants(sizes.main_tracks)
+    if args.only:
+        todo = [v for v in todo if slug(v.name) in args.only]
+    # scratch and the main pre-trained variant on every seed first, then the ablations seed-major: a run cut short
+    # still has the headline comparison over all seeds
+    head = [v for v in todo if v.name in ("scratch", "pt all three")]
+    rest = [v for v in todo if v not in head]
+    plan = [(s, v) for s in args.seeds for v in head] + [(s, v) for s in args.seeds for v in rest]
+    cv = constant_velocity(data["val"])
+    meta: dict[str, Any] = {"mode": "quick" if args.quick else "default", "sizes": dataclasses.asdict(sizes),
+                            "encoder_branch": branch,
+                            "seeds": args.seeds, "machine": f"{torch.get_num_threads()} torch threads, CPU",
+                            "random_encoder_spread": embedding_spread(None, probe, 0), "data_checks": data["checks"]}
+    results: list[dict[str, Any]] = []
+    text = ""
+    for seed, variant in plan:
+        r = run_variant(variant, seed, sizes, data, work / "runs", probe, branch)
+        results.append(r)
+        print(f"[{time.time() - t0:6.0f} s] {variant.name:32s} seed {seed}: "
+              + "  ".join(f"{m} {r['val'][m]:.3f}" for m in METRICS) + f"  ({r['seconds']:.0f} s)", flush=True)
+        # after every run, from every cached run of these settings and seeds: partial results survive a cut,
+        # and `--only` reruns still report the whole table
+        cached = [json.loads(p.read_text()) for p in sorted((work / "runs").glob("*/seed*/result.json"))]
+        text = write_report(out, [c for c in cached if c["seed"] in args.seeds], meta, cv, sizes, t0)
+    print("\n" + text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
