@@ -83,12 +83,12 @@ def pretrain(
     Under torchrun (`torchrun --nproc-per-node 8 -m smartpretrain.train.cli pretrain ...`, or `make pretrain
     GPUS=8`) every process is one DDP rank; --batch-size is per rank.
     """
-    from .pretrain import PretrainConfig, config_from_run
+    from .pretrain import PretrainConfig
     from .pretrain import pretrain as run_pretrain
 
     if resume is not None:
         run_dir = resume if resume.is_dir() else resume.parent.parent
-        config = config_from_run(run_dir)
+        config = PretrainConfig.from_run(run_dir)
     else:
         if not shards:
             raise typer.BadParameter("give at least one --shards", param_hint="--shards")
@@ -162,11 +162,10 @@ def finetune(
     """Fine-tune a backbone with its own supervised loss on downstream samples (or train it from scratch)."""
     from .export import read_encoder
     from .finetune import FinetuneConfig
-    from .finetune import config_from_run as finetune_config
     from .finetune import finetune as run_finetune
 
     if resume is not None:
-        config = finetune_config(resume)
+        config = FinetuneConfig.from_run(resume)
     else:
         if not shards:
             raise typer.BadParameter("give at least one --shards", param_hint="--shards")
@@ -244,12 +243,12 @@ def show_reconstruction(
         "--shards", help="Where to find the scenario (default: the run's own shard sets).")] = None,
 ) -> None:
     """Draw window t, the true window t' and its reconstruction from window t (the run's epoch-0 pair)."""
-    from .pretrain import config_from_run
+    from .pretrain import PretrainConfig
     from .show_reconstruction import draw, find_scenario, reconstruction_pair
 
-    sources = list(shards) if shards else config_from_run(run).shards
+    sources = list(shards) if shards else PretrainConfig.from_run(run).shards
     pair, recon, truth = reconstruction_pair(run, find_scenario(sources, scenario, history=None if scenario else
-                                                                config_from_run(run).backbone().history_steps))
+                                                                PretrainConfig.from_run(run).backbone().history_steps))
     error = float(np.linalg.norm(recon - truth, axis=-1).mean())
     typer.echo(f"wrote {draw(pair, recon, out)} ({len(recon)} agents, mean reconstruction error {error:.2f} m)")
 

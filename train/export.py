@@ -46,18 +46,16 @@ def choose_branch(branch: str, steps: int, total_steps: int, base_momentum: floa
 
 def export_encoder(run: Path | str, out: Path | str, branch: str = "auto") -> Path:
     """Write `out` from a run folder (its last checkpoint) or a checkpoint file of a pre-training run."""
-    from .pretrain import config_from_run
-    from .ssl import SmartPretrain
+    from .pretrain import PretrainConfig
 
     run = Path(run)
     run_dir = run if run.is_dir() else run.parent.parent
-    config = config_from_run(run_dir)
+    config = PretrainConfig.from_run(run_dir)
     state = load_checkpoint(run)
     total_steps = int(RunFolder(run_dir).read_config().get("total_steps", state["step"]))
     branch, init_weight = choose_branch(branch, int(state["step"]), max(1, total_steps), config.base_momentum)
     backbone = config.backbone()
-    model = SmartPretrain(backbone, tau=config.tau, lam=config.lam, use_tcl=config.tcl, use_trl=config.trl,
-                          recon_loss=config.recon_loss, base_momentum=config.base_momentum)  # type: ignore[arg-type]
+    model = config.wrapper(backbone)
     model.load_state_dict(state["model"])
     payload = {
         "format": ENCODER_FORMAT, "model": config.model, "history_steps": backbone.history_steps,

@@ -4,38 +4,33 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import torch
 from torch import nn
 
 from .backbones import Backbone, build
 from .launch import launch, shutdown
-from .loop import LoopSettings, SkippingCollate, run_loop
+from .loop import SkippingCollate, run_loop
 from .pair_batch import PairBatch, collate_pair_batch
 from .pairs import WindowPairs
+from .run_config import RunConfig
 from .run_folder import RunFolder
 from .ssl import SmartPretrain
 from .stream import ShardStream
 
 
 @dataclass
-class PretrainConfig:
-    """Every option of a pre-training run; stored as the run's config.json (and read back by --resume)."""
+class PretrainConfig(RunConfig):
+    """Every option of a pre-training run (the shared ones in RunConfig)."""
 
-    shards: list[str]
+    command: ClassVar[str] = "pretrain"
+
     out: str = "runs/pretrain"
-    model: str = "hivt64"
-    history_steps: int | None = None  # None: the model preset's
-    weights: list[float] | None = None
     epochs: int = 128  # the paper's
-    max_steps: int | None = None  # caps the run; the schedules span the capped length
-    batch_size: int = 32  # scenarios per rank per step
-    lr: float = 5e-4
-    weight_decay: float = 1e-4
-    warmup_steps: int | None = None  # None: 5% of the run
+    weights: list[float] | None = None
     tau: float = 0.07
     lam: float = 1.0
     tcl: bool = True
@@ -43,23 +38,12 @@ class PretrainConfig:
     recon_loss: str = "l1"
     base_momentum: float = 0.996
     ordered: bool = True
-    seed: int = 0
-    workers: int = 2
-    shuffle_buffer: int = 64
-    skip_corrupt: bool = False
-    checkpoint_every: int = 500
-    log_every: int = 10
-    device: str = "auto"
-    model_options: dict[str, Any] = field(default_factory=dict)
 
     def backbone(self) -> Backbone:
         options = dict(self.model_options)
         if self.history_steps is not None:
             options["history_steps"] = self.history_steps
         return build(self.model, **options)
-
-    def settings(self) -> LoopSettings:
-        return LoopSettings.of(self, "pretrain")
 
     def wrapper(self, backbone: Backbone) -> SmartPretrain:
         return SmartPretrain(backbone, tau=self.tau, lam=self.lam, use_tcl=self.tcl, use_trl=self.trl,
@@ -110,10 +94,3 @@ def pretrain(config: PretrainConfig, *, resume: str | Path | None = None, stop_a
                         checkpoint_extra={"model_name": config.model, "history_steps": backbone.history_steps})
     finally:
         shutdown(layout)
-
-
-def config_from_run(run: str | Path) -> PretrainConfig:
-    """The PretrainConfig a run folder was started with."""
-    stored = RunFolder(run).read_config()
-    names = {f.name for f in dataclasses.fields(PretrainConfig)}
-    return PretrainConfig(**{k: v for k, v in stored.items() if k in names})

@@ -17,9 +17,8 @@ from ..schema import Scenario
 from ..schema.enums import PolylineType
 from .pair_batch import collate_pair_batch
 from .pairs import pair_rng
-from .pretrain import config_from_run
+from .pretrain import PretrainConfig
 from .run_folder import load_checkpoint
-from .ssl import SmartPretrain
 from .stream import ShardStream
 from .views import WindowPair, draw_window_starts, pair_at
 
@@ -50,12 +49,11 @@ def to_scene_frame(local: np.ndarray, origin: np.ndarray, heading: np.ndarray) -
 def reconstruction_pair(run: Path, scenario: Scenario) -> tuple[WindowPair, np.ndarray, np.ndarray]:
     """The run's epoch-0 pair of `scenario`, the decoded window t' [N, H, 2] in the scene frame, and the true
     window t' of the same N agents."""
-    config = config_from_run(run)
+    config = PretrainConfig.from_run(run)
     if not config.trl:
         raise ValueError(f"{run} was pre-trained with --no-trl: it has no reconstruction decoder to show")
     backbone = config.backbone()
-    model = SmartPretrain(backbone, tau=config.tau, lam=config.lam, use_tcl=config.tcl, use_trl=config.trl,
-                          recon_loss=config.recon_loss, base_momentum=config.base_momentum)  # type: ignore[arg-type]
+    model = config.wrapper(backbone)
     model.load_state_dict(load_checkpoint(run)["model"])
     model.eval()
     history = backbone.history_steps
