@@ -72,7 +72,7 @@ from ..gc_pause import gc_paused
 from ..map_builder import MapBuilder
 from ..tracks import TrackStats, select_tracks
 from .discover import parse_item
-from .tfrecord import RecordError, looks_like_tf_example, read_record
+from .tfrecord import RecordError, looks_like_tf_example, read_record, read_varint
 
 __all__ = ["GAP_SPLIT_M", "read_scenario", "scenario_from_proto"]
 
@@ -147,18 +147,6 @@ def _records(buf_np: np.ndarray, dtype: np.dtype) -> np.ndarray:
 # ------------------------------------------------------------------------------------------------------------
 
 
-def _varint(buf: bytes, pos: int) -> tuple[int, int]:
-    """(value, position after it) of the varint at buf[pos]."""
-    value = shift = 0
-    while True:
-        byte = buf[pos]
-        pos += 1
-        value |= (byte & 0x7F) << shift
-        if byte < 0x80:
-            return value, pos
-        shift += 7
-
-
 def _fields(buf: bytes, start: int, end: int) -> list[tuple[int, int, int, int]]:
     """(field number, key position, value start, value end) of each varint / length-delimited field of buf[start:end].
 
@@ -172,13 +160,13 @@ def _fields(buf: bytes, start: int, end: int) -> list[tuple[int, int, int, int]]
         key = buf[pos]
         pos += 1
         if key >= 0x80:
-            key, pos = _varint(buf, key_pos)
+            key, pos = read_varint(buf, key_pos, end)
         wire = key & 7
         if wire == 2:
             size = buf[pos]
             pos += 1
             if size >= 0x80:
-                size, pos = _varint(buf, pos - 1)
+                size, pos = read_varint(buf, pos - 1, end)
             out.append((key >> 3, key_pos, pos, pos + size))
             pos += size
         elif wire == 0:
@@ -206,7 +194,7 @@ def _first(buf: bytes, start: int, end: int, number: int) -> int:
         key = buf[pos]
         pos += 1
         if key >= 0x80:
-            key, pos = _varint(buf, key_pos)
+            key, pos = read_varint(buf, key_pos, end)
         wire = key & 7
         if wire == 2:
             if key >> 3 == number:
@@ -214,7 +202,7 @@ def _first(buf: bytes, start: int, end: int, number: int) -> int:
             size = buf[pos]
             pos += 1
             if size >= 0x80:
-                size, pos = _varint(buf, pos - 1)
+                size, pos = read_varint(buf, pos - 1, end)
             pos += size
         elif wire == 0:
             if key >> 3 == number:

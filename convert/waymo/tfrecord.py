@@ -158,7 +158,8 @@ def write_records(path: Path | str, records: Iterable[bytes]) -> Path:
 _LEN = 2  # protobuf wire type of length-delimited fields
 
 
-def _varint(buf: bytes, pos: int, end: int) -> tuple[int, int]:
+def read_varint(buf: bytes, pos: int, end: int) -> tuple[int, int]:
+    """(value, position after it) of the protobuf varint at buf[pos]; ValueError past `end` or over 64 bits."""
     value = shift = 0
     while True:
         if pos >= end or shift > 63:
@@ -181,10 +182,10 @@ def _len_fields(buf: bytes, start: int, end: int, *, partial: bool = False) -> l
     pos = start
     while pos < end:
         try:
-            key, pos = _varint(buf, pos, end)
+            key, pos = read_varint(buf, pos, end)
             if key & 7 != _LEN:
                 raise ValueError("not a length-delimited field")
-            size, pos = _varint(buf, pos, end)
+            size, pos = read_varint(buf, pos, end)
         except ValueError:
             if partial:  # the prefix ends inside a key or a length
                 break
@@ -212,10 +213,10 @@ def looks_like_tf_example(data: bytes, *, complete: bool = True, entries_checked
     entries) or another field, and it has tracks (field 2) and map features (field 8).
     """
     try:
-        key, pos = _varint(data, 0, len(data))
+        key, pos = read_varint(data, 0, len(data))
         if key != (1 << 3) | _LEN:
             return False
-        size, pos = _varint(data, pos, len(data))
+        size, pos = read_varint(data, pos, len(data))
         cut = pos + size > len(data)
         if complete and (cut or any(number != 1 for number, _, _ in _len_fields(data, 0, len(data)))):
             return False
