@@ -221,3 +221,6 @@ def test_ddp_ranks_with_skipped_batches_and_a_corrupt_shard_stay_in_step(shards:
     ranks = [json.loads((out / f"rank{r}.json").read_text()) for r in range(2)]
     assert ranks[0]["steps"] == ranks[1]["steps"] == ranks[0]["total_steps"]
     assert sum(r["skipped"].get("too short for two windows", 0) for r in ranks) > 0
+    # the ranks skipped their pair-less batches together, so they consumed the same number of batches (batch 1):
+    # rank 0's stream position, which the checkpoint stores for all ranks, is every rank's
+    assert ranks[0]["scenarios"] == ranks[1]["scenarios"]
