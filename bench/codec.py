@@ -3,7 +3,8 @@
 The scenarios are N copies of the AV2 samples (see av2_copies.py) converted with `read_scenario`, once per track
 policy (`--tracks complete` and `--tracks all`). Alternatives, each as the members one webdataset sample would have:
 
-  blosc2-zstd, zstd, none   our `encode(scenario, codec)`: one `.scenario.msgpack` member (baseline: "none");
+  blosc2-lz4, blosc2-zstd,
+  zstd, none                our `encode(scenario, codec)`: one `.scenario.msgpack` member (baseline: "none");
   npz                       `np.savez_compressed` of every array + the metadata as a JSON byte array, one member;
   npy-per-array             one uncompressed `.npy` member per array + a `.meta.json` member.
 
@@ -97,6 +98,7 @@ def _npy_decode(members: Members) -> Scenario:
 
 
 ALTERNATIVES: dict[str, tuple[Callable[[Scenario], Members], Callable[[Members], Scenario]]] = {
+    "blosc2-lz4": _codec("blosc2-lz4"),
     "blosc2-zstd": _codec("blosc2-zstd"),
     "zstd": _codec("zstd"),
     "none": _codec("none"),
@@ -245,6 +247,10 @@ def main(argv: list[str] | None = None) -> int:
 
         print(f"  --tracks {policy}: smallest = {b['size']}, fastest through webdataset = "
               f"{b['webdataset_decode']}, fastest compressed = {b['webdataset_decode_compressed']}")
+        print(f"    blosc2-lz4 vs blosc2-zstd: size {rel('blosc2-lz4', 'blosc2-zstd', 'tar_kib'):.2f}x, "
+              f"encode {rel('blosc2-lz4', 'blosc2-zstd', 'encode_ms'):.2f}x, "
+              f"decode {rel('blosc2-lz4', 'blosc2-zstd', 'decode_ms'):.2f}x (time), "
+              f"webdataset rate {rel('blosc2-lz4', 'blosc2-zstd', 'wds_scenarios_per_s'):.2f}x")
         print(f"    blosc2-zstd vs zstd: size {rel('blosc2-zstd', 'zstd', 'tar_kib'):.2f}x, "
               f"webdataset rate {rel('blosc2-zstd', 'zstd', 'wds_scenarios_per_s'):.2f}x")
         print(f"    npz vs blosc2-zstd: size {rel('npz', 'blosc2-zstd', 'tar_kib'):.2f}x, "

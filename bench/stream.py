@@ -22,7 +22,8 @@ from smartpretrain.convert.argoverse2.discover import discover
 from smartpretrain.convert.argoverse2.write import write_sample
 from smartpretrain.convert.config import ConvertConfig
 from smartpretrain.convert.writer import convert_split
-from smartpretrain.schema.codec import encode
+from smartpretrain.schema import SCHEMA_VERSION
+from smartpretrain.schema.codec import DEFAULT_CODEC, encode
 from smartpretrain.schema.shards import iter_scenarios
 from smartpretrain.train.collate import collate_pairs
 from smartpretrain.train.loader import BatchLoader
@@ -31,20 +32,22 @@ from smartpretrain.train.views import sample_pair
 from torch.utils.data import DataLoader, IterableDataset
 
 
-def make_shards(root: Path, scenarios: int, distinct: int, shard_size: int) -> Path:
+def make_shards(root: Path, scenarios: int, distinct: int, shard_size: int, codec: str = DEFAULT_CODEC,
+                name: str = "set") -> Path:
     """`distinct` generated AV2 scenes converted for real, re-packed as `scenarios` copies with new ids."""
-    write_sample(root / "raw" / "train", distinct, seed=11, progress=False)
-    items = discover(root / "raw" / "train")["train"]
-    convert_split(items, root / "conv", "train", ConvertConfig("argoverse2", shard_size=64), progress=False)
+    if not (root / "conv").is_dir():
+        write_sample(root / "raw" / "train", distinct, seed=11, progress=False)
+        items = discover(root / "raw" / "train")["train"]
+        convert_split(items, root / "conv", "train", ConvertConfig("argoverse2", shard_size=64), progress=False)
     base = [s.scenario for s in iter_scenarios(root / "conv")]
-    out = root / "set"
+    out = root / name
     out.mkdir()
     entries = []
     for index, first in enumerate(range(0, scenarios, shard_size)):
         buffer, members = io.BytesIO(), []
         with tarfile.open(fileobj=buffer, mode="w", format=tarfile.PAX_FORMAT) as tar:
             for n in range(first, min(first + shard_size, scenarios)):
-                blob = encode(dataclasses.replace(base[n % len(base)], scenario_id=f"copy-{n}"))
+                blob = encode(dataclasses.replace(base[n % len(base)], scenario_id=f"copy-{n}"), codec)
                 info = tarfile.TarInfo(f"argoverse2/train/copy-{n}.scenario.msgpack")
                 info.size = len(blob)
                 tar.addfile(info, io.BytesIO(blob))
@@ -54,7 +57,7 @@ def make_shards(root: Path, scenarios: int, distinct: int, shard_size: int) -> P
         (out / f"shard-{index:06d}.json").write_text(json.dumps({"members": members}))
         entries.append({"path": f"shard-{index:06d}.tar", "count": len(members), "bytes": len(data),
                         "sha256": hashlib.sha256(data).hexdigest(), "index": f"shard-{index:06d}.json"})
-    manifest = {"format": "smartpretrain.shards", "schema_version": "1.0.0", "codec": "blosc2-zstd",
+    manifest = {"format": "smartpretrain.shards", "schema_version": SCHEMA_VERSION, "codec": codec,
                 "dataset": "argoverse2", "split": "train", "counts": {"written": scenarios}, "shards": entries}
     (out / "manifest.json").write_text(json.dumps(manifest))
     return out
@@ -101,6 +104,7 @@ def main() -> None:
     parser.add_argument("--shard-size", type=int, default=50)
     parser.add_argument("--history", type=int, default=50)
     parser.add_argument("--batch-size", type=int, default=16)
+    parser.add_argument("--compare-codec", default="blosc2-zstd", help="also time decoding with this codec ('' = no)")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         folder = make_shards(Path(tmp), args.scenarios, args.distinct, args.shard_size)
@@ -110,7 +114,14 @@ def main() -> None:
         print(f"raw tarfile member read      {raw:9.0f} members/s (the limit)")
         stream = ShardStream([str(folder)], batch_size=args.batch_size)
         decoded, _ = rate(lambda: sum(1 for _ in stream))
-        print(f"ShardStream decode           {decoded:9.0f} scenarios/s  ({decoded / raw:.2f}x raw)")
+        print(f"ShardStream decode           {decoded:9.0f} scenarios/s  ({decoded / raw:.2f}x raw; {DEFAULT_CODEC})")
+        if args.compare_codec and args.compare_codec != DEFAULT_CODEC:
+            other = make_shards(Path(tmp), args.scenarios, args.distinct, args.shard_size, args.compare_codec, "other")
+            other_raw, _ = rate(lambda: raw_read(other))
+            other_stream = ShardStream([str(other)], batch_size=args.batch_size)
+            other_rate, _ = rate(lambda: sum(1 for _ in other_stream))
+            print(f"  same, {args.compare_codec:<20} {other_rate:9.0f} scenarios/s  ({other_rate / other_raw:.2f}x "
+                  f"its raw read of {other_raw:.0f}/s; {DEFAULT_CODEC} decodes {decoded / other_rate:.2f}x faster)")
         one = None
         for workers in (0, 1, 2):
             # Collate in the workers, as a trainer does; BatchLoader hands batches over as pickled numpy arrays.

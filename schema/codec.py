@@ -7,6 +7,7 @@ never executes anything.
 
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 import msgpack
@@ -16,8 +17,12 @@ from .scenario import ARRAY_FIELDS, META_FIELDS, SCHEMA_VERSION, Scenario
 from .versioning import check_compatible
 
 FORMAT_NAME = "smartpretrain.scenario"
-DEFAULT_CODEC = "blosc2-zstd"
-CODECS = ("blosc2-zstd", "zstd", "none")
+DEFAULT_CODEC = "blosc2-lz4"
+CODECS = ("blosc2-lz4", "blosc2-zstd", "zstd", "none")
+# blosc2-lz4 (schema 1.1) replaced blosc2-zstd as the default: measured on generated AV2 scenarios (bench/codec.py),
+# decoding is ~1.9x and encoding ~2x faster for ~11% more bytes; zstd's per-call context set-up (~15 us) was most
+# of the cost of decoding the small per-agent arrays. Level 5: smaller and no slower than level 1 here.
+_BLOSC2_CLEVEL = {"blosc2-lz4": 5, "blosc2-zstd": 1}
 # Arrays smaller than this are stored uncompressed (their entry says "codec": "none"): measured, a blosc2 call
 # costs ~8 us whatever the size, which for the ~20 tiny per-agent and per-polyline arrays was half of decoding.
 RAW_BELOW_BYTES = 512
@@ -50,10 +55,11 @@ def _compress(data: bytes, codec: str, typesize: int) -> bytes:
         import zstandard
 
         return zstandard.ZstdCompressor(level=3).compress(data)
-    if codec == "blosc2-zstd":
+    if codec in _BLOSC2_CLEVEL:
         blosc2 = _blosc2_single_threaded()
-        return blosc2.compress(data, typesize=typesize, clevel=1, filter=blosc2.Filter.SHUFFLE,
-                               codec=blosc2.Codec.ZSTD)
+        inner = blosc2.Codec.LZ4 if codec == "blosc2-lz4" else blosc2.Codec.ZSTD
+        return blosc2.compress(data, typesize=typesize, clevel=_BLOSC2_CLEVEL[codec], filter=blosc2.Filter.SHUFFLE,
+                               codec=inner)
     raise ValueError(f"unknown codec {codec!r}; known: {', '.join(CODECS)}")
 
 
@@ -64,9 +70,10 @@ def _decompress(data: bytes, codec: str) -> bytes:
         import zstandard
 
         return zstandard.ZstdDecompressor().decompress(data)
-    if codec == "blosc2-zstd":
+    if codec in _BLOSC2_CLEVEL:  # a blosc2 chunk names its own inner codec
         return _blosc2_single_threaded().decompress(data)
-    raise DecodeError(f"unknown codec {codec!r}; known: {', '.join(CODECS)}")
+    raise DecodeError(f"unknown codec {codec!r}; this reader (schema {SCHEMA_VERSION}) knows {', '.join(CODECS)}: "
+                      "data from a newer smartpretrain needs a newer reader")
 
 
 def encode(scenario: Scenario, codec: str = DEFAULT_CODEC) -> bytes:
@@ -92,8 +99,21 @@ def encode(scenario: Scenario, codec: str = DEFAULT_CODEC) -> bytes:
     return msgpack.packb(envelope, use_bin_type=True)
 
 
-def decode(data: bytes) -> Scenario:
-    """Parse bytes written by `encode`; refuses another major schema version."""
+_TARGET_DTYPES = [(name, np.dtype(dtype)) for name, (dtype, _shape) in ARRAY_FIELDS.items()]
+_compatible_versions: set[str] = set()
+
+
+@functools.lru_cache(maxsize=64)
+def _dtype(text: str) -> np.dtype:
+    return np.dtype(text)
+
+
+def decode(data: bytes | memoryview) -> Scenario:
+    """Parse bytes written by `encode`; refuses another major schema version.
+
+    Per-array work is kept to a few C calls (a decoded scenario has ~30 arrays, so ~1 us of Python per array is
+    a visible share of decoding).
+    """
     try:
         envelope = msgpack.unpackb(data, raw=False, strict_map_key=True)
     except Exception as exc:  # msgpack raises several unrelated types
@@ -101,21 +121,25 @@ def decode(data: bytes) -> Scenario:
     if not isinstance(envelope, dict) or envelope.get("format") != FORMAT_NAME:
         raise DecodeError(f"not a {FORMAT_NAME} record")
     version = str(envelope.get("schema_version"))
-    check_compatible(version, SCHEMA_VERSION)
+    if version not in _compatible_versions:
+        check_compatible(version, SCHEMA_VERSION)
+        _compatible_versions.add(version)
     codec = envelope["codec"]
     meta = envelope["meta"]
     kwargs: dict[str, Any] = {name: meta[name] for name in META_FIELDS if name in meta}
     kwargs["schema_version"] = version  # the envelope's version is authoritative
     kwargs["origin"] = np.asarray(meta["origin"], dtype=np.float64)
     kwargs["track_id"] = list(envelope["track_id"])
-    for name, (dtype, _shape) in ARRAY_FIELDS.items():
-        entry = envelope["arrays"].get(name)
+    arrays = envelope["arrays"]
+    for name, dtype in _TARGET_DTYPES:
+        entry = arrays.get(name)
         if entry is None:  # a field added in a later minor version that this record predates
             continue
         try:
-            raw = _decompress(entry["data"], entry.get("codec", codec))
-            kwargs[name] = np.frombuffer(raw, dtype=np.dtype(entry["dtype"])).reshape(entry["shape"]).astype(
-                dtype, copy=False)
+            array_codec = entry.get("codec", codec)
+            raw = entry["data"] if array_codec == "none" else _decompress(entry["data"], array_codec)
+            value = np.frombuffer(raw, dtype=_dtype(entry["dtype"])).reshape(entry["shape"])
+            kwargs[name] = value if value.dtype == dtype else value.astype(dtype)
         except DecodeError:
             raise
         except Exception as exc:

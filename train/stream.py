@@ -33,6 +33,9 @@ epoch at the SAMPLE level from the manifests' counts alone, before any shard is 
    than `len(stream)` samples, and under DDP the trainer must tolerate uneven ends (e.g. `Join`).
 
 A worker reads only the shards its positions need and keeps the last few (enough for a shuffle window) in memory.
+7. Read-ahead. While the members of one shard are decoded, a background thread reads and sha256-checks the next
+   shard this worker will need (file reads and hashlib release the GIL): measured here the sha256 alone was a
+   third of the per-scenario cost. A sample is still only yielded from a shard whose check has passed.
 With `persistent_workers=True` DataLoader workers keep their copy of the stream: call `set_epoch` before workers
 start, i.e. do not combine persistent workers with epochs.
 """
@@ -41,7 +44,8 @@ from __future__ import annotations
 
 import math
 from collections import OrderedDict
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
+from concurrent.futures import Future, ThreadPoolExecutor
 
 import numpy as np
 import torch
@@ -227,30 +231,34 @@ class ShardStream(IterableDataset):
         keep = math.ceil((self.shuffle_buffer + num_workers * self.batch_size) / self._typical_count) + 2
         cache: OrderedDict[int, tuple[bytes, list[Member]] | None] = OrderedDict()
         self._taken = 0
-        for shard_id, member in zip(shard_ids.tolist(), member_ids.tolist()):
-            if shard_id not in cache:
-                cache[shard_id] = self._load(shard_id)
-                while len(cache) > keep:
-                    cache.popitem(last=False)
-            else:
-                cache.move_to_end(shard_id)
-            loaded = cache[shard_id]
-            if loaded is None:  # a corrupt shard, skipped
-                self.skipped += 1
-                continue
-            data, members = loaded
-            key, offset, size = members[member]
-            try:
-                scenario = decode(data[offset:offset + size])
-            except (DecodeError, SchemaVersionError) as exc:
-                set_index, shard = self._shard_of[shard_id]
-                error = ShardError(f"{self.sets[set_index].location(shard)}: sample {key}: {exc}")
-                if not self.skip_corrupt:
-                    raise error from exc
-                self.skipped += 1
-                continue
-            self._taken += 1
-            yield scenario
+        read_ahead = _ReadAhead(self._load, shard_ids)
+        try:
+            for shard_id, member in zip(shard_ids.tolist(), member_ids.tolist()):
+                if shard_id not in cache:
+                    cache[shard_id] = read_ahead.load(shard_id)
+                    while len(cache) > keep:
+                        cache.popitem(last=False)
+                else:
+                    cache.move_to_end(shard_id)
+                loaded = cache[shard_id]
+                if loaded is None:  # a corrupt shard, skipped
+                    self.skipped += 1
+                    continue
+                data, members = loaded
+                key, offset, size = members[member]
+                try:
+                    scenario = decode(memoryview(data)[offset:offset + size])  # no 100 KB copy per sample
+                except (DecodeError, SchemaVersionError) as exc:
+                    set_index, shard = self._shard_of[shard_id]
+                    error = ShardError(f"{self.sets[set_index].location(shard)}: sample {key}: {exc}")
+                    if not self.skip_corrupt:
+                        raise error from exc
+                    self.skipped += 1
+                    continue
+                self._taken += 1
+                yield scenario
+        finally:
+            read_ahead.close()
 
     def _load(self, shard_id: int) -> tuple[bytes, list[Member]] | None:
         set_index, shard = self._shard_of[shard_id]
@@ -262,3 +270,36 @@ class ShardStream(IterableDataset):
             if not self.skip_corrupt:
                 raise
             return None
+
+
+class _ReadAhead:
+    """Loads shards in the order of their first use, one shard ahead, in a single background thread.
+
+    `load(shard)` returns that shard's (bytes, members) — from the thread when it was read ahead, else read now —
+    and starts reading the next shard of the first-use order. Errors surface in `load`, in the caller's thread.
+    """
+
+    def __init__(self, load: Callable[[int], tuple[bytes, list[Member]] | None], shard_ids: np.ndarray) -> None:
+        _, first = np.unique(shard_ids, return_index=True)
+        self._order = shard_ids[np.sort(first)].tolist()
+        self._next = {shard: self._order[i + 1] for i, shard in enumerate(self._order[:-1])}
+        self._read = load
+        self._pool: ThreadPoolExecutor | None = None
+        self._pending: dict[int, Future] = {}
+        self._requested: set[int] = set()  # each shard is read ahead at most once (a reload after eviction is not)
+
+    def load(self, shard_id: int) -> tuple[bytes, list[Member]] | None:
+        future = self._pending.pop(shard_id, None)
+        upcoming = self._next.get(shard_id)
+        if upcoming is not None and upcoming not in self._requested:
+            self._requested.add(upcoming)
+            if self._pool is None:
+                self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="shard-read-ahead")
+            self._pending[upcoming] = self._pool.submit(self._read, upcoming)
+        return self._read(shard_id) if future is None else future.result()
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=False, cancel_futures=True)  # an abandoned read ends on its own
+            self._pool = None
+        self._pending.clear()

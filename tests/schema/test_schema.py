@@ -19,7 +19,7 @@ from smartpretrain.schema import (
     encode,
     validate,
 )
-from smartpretrain.schema.codec import CODECS
+from smartpretrain.schema.codec import CODECS, DEFAULT_CODEC
 
 
 def make_scenario(num_agents: int = 3, horizon: int = 12, native: int = 10) -> Scenario:
@@ -92,6 +92,38 @@ def test_round_trip_is_exact(codec):
     validate(out)
     np.testing.assert_array_equal(out.origin, s.origin)
     assert out.origin.dtype == np.float64
+
+
+def _blosc2_inner_codecs(record: bytes) -> set[int]:
+    """The compressor format code of every blosc2 chunk in a record (header byte 2, bits 5-7: 1 lz4, 4 zstd)."""
+    arrays = msgpack.unpackb(record)["arrays"]
+    return {entry["data"][2] >> 5 for entry in arrays.values() if "codec" not in entry}
+
+
+@pytest.mark.parametrize(("codec", "inner"), [("blosc2-lz4", 1), ("blosc2-zstd", 4)])
+def test_blosc2_codec_names_the_compressor_really_used(codec, inner):
+    s = make_scenario()
+    s.map_points = np.random.default_rng(0).normal(size=(400, 3)).astype(np.float32)  # large enough to compress
+    assert _blosc2_inner_codecs(encode(s, codec)) == {inner}
+
+
+def test_default_codec_is_lz4_and_older_zstd_records_still_read():
+    assert DEFAULT_CODEC == "blosc2-lz4"
+    s = make_scenario()
+    envelope = msgpack.unpackb(encode(s, "blosc2-zstd"))
+    envelope["schema_version"] = "1.0.0"  # what the previous version wrote
+    out = decode(msgpack.packb(envelope, use_bin_type=True))
+    assert out.schema_version == "1.0.0"
+    out.schema_version = s.schema_version
+    assert_same(s, out)
+
+
+def test_unknown_codec_is_refused_naming_it_and_the_readers_version():
+    envelope = msgpack.unpackb(encode(make_scenario()))
+    envelope["codec"] = "brotli-9"
+    envelope["arrays"]["position"].pop("codec", None)
+    with pytest.raises(DecodeError, match=rf"unknown codec 'brotli-9'.*schema {SCHEMA_VERSION}"):
+        decode(msgpack.packb(envelope, use_bin_type=True))
 
 
 def test_encoding_is_deterministic():

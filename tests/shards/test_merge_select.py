@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from smartpretrain.schema import ARRAY_FIELDS
+from smartpretrain.schema import ARRAY_FIELDS, SCHEMA_VERSION
 from smartpretrain.schema.setio import SetWriter, sample_key
 from smartpretrain.schema.shards import iter_scenarios
 from tooling_tree import build_tree
@@ -86,7 +86,7 @@ def test_merge_refuses_another_schema_version(parts, sp_shards, tmp_path):
     result = sp_shards("merge", parts[0], b, "--out", tmp_path / "m")
     assert result.exit_code == 1
     assert "schema versions differ" in result.stderr and "schema 2.0.0" in result.stderr
-    assert "schema 1.0.0" in result.stderr and str(part) in result.stderr
+    assert f"schema {SCHEMA_VERSION}" in result.stderr and str(part) in result.stderr
 
 
 def test_merge_refuses_missing_and_damaged_shards(parts, sp_shards, tmp_path):

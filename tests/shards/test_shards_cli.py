@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 from conftest import copy_id
-from smartpretrain.schema import ARRAY_FIELDS, SCHEMA_VERSION
+from smartpretrain.schema import ARRAY_FIELDS, DEFAULT_CODEC, SCHEMA_VERSION
 
 NUM_SCENARIOS = 6
 SHARD_SIZE = 3
@@ -50,7 +50,7 @@ def test_ls_lists_the_set(converted, sp_shards):
     assert fields[1:4] == [str(NUM_SCENARIOS), "0", "2"]
     manifest = json.loads((converted / "argoverse2" / "train" / "manifest.json").read_text())
     assert float(fields[4]) == pytest.approx(sum(s["bytes"] for s in manifest["shards"]) / 2**20, abs=0.006)
-    assert fields[5:7] == [SCHEMA_VERSION, "blosc2-zstd"]
+    assert fields[5:7] == [SCHEMA_VERSION, DEFAULT_CODEC]
     assert fields[7] == str(converted / "argoverse2" / "train")
 
 

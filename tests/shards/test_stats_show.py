@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from PIL import Image
+from smartpretrain.schema import SCHEMA_VERSION
 from smartpretrain.schema.enums import AgentType, PolylineType, TrackCategory
 from tooling_tree import build_tree
 
@@ -121,7 +122,8 @@ def test_stats_refuses_a_manifest_that_does_not_match_its_shards(tree, sp_shards
     assert result.exit_code == 1 and "shard-000002.tar: listed in the manifest but missing" in result.stderr
     (copy / "manifest.json").write_text(json.dumps({**manifest, "schema_version": "2.0.0"}))
     result = sp_shards("stats", copy, "-q")
-    assert result.exit_code == 1 and "data has schema version 2.0.0, this reader speaks 1.0.0" in result.stderr
+    assert result.exit_code == 1
+    assert f"data has schema version 2.0.0, this reader speaks {SCHEMA_VERSION}" in result.stderr
 
 
 def test_show_one_scenario_per_id(tree, sp_shards, tmp_path):

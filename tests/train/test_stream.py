@@ -164,6 +164,35 @@ def test_flipped_byte_names_the_shard_and_skip_counts(tmp_path: Path, base: list
     assert not {f"a-{i}" for i in range(10, 15)} & set(got)
 
 
+def test_read_ahead_reads_each_shard_once_in_another_thread_and_fails_in_order(tmp_path: Path, base: list) -> None:
+    folder = write_set(tmp_path / "s", base, UNEVEN, "a")
+    stream = ShardStream([str(folder)], shuffle_buffer=1)
+    reads: list[tuple[int, str]] = []
+    load = stream._load
+
+    def counting_load(shard_id: int):  # noqa: ANN202 - whatever _load returns
+        reads.append((shard_id, threading.current_thread().name))
+        return load(shard_id)
+
+    stream._load = counting_load
+    got = ids(stream)
+    assert sorted(got) == sorted(f"a-{i}" for i in range(sum(UNEVEN)))
+    assert sorted(shard for shard, _ in reads) == list(range(len(UNEVEN)))  # every shard read exactly once
+    assert sum(name.startswith("shard-read-ahead") for _, name in reads) == len(UNEVEN) - 1  # all but the first
+    # A corrupt shard that was read ahead fails only when the stream reaches it, after the earlier shards' samples.
+    shard_ids, _ = stream.positions()
+    order = list(dict.fromkeys(shard_ids.tolist()))
+    bad = folder / f"shard-{order[3]:06d}.tar"
+    data = bytearray(bad.read_bytes())
+    data[700] ^= 0xFF
+    bad.write_bytes(bytes(data))
+    seen: list[str] = []
+    with pytest.raises(ShardError, match=f"{bad.name}.*sha256"):
+        for scenario in ShardStream([str(folder)], shuffle_buffer=1):
+            seen.append(scenario.scenario_id)
+    assert len(seen) == sum(UNEVEN[i] for i in order[:3])
+
+
 def test_undecodable_sample_names_shard_and_key(tmp_path: Path, base: list) -> None:
     folder = write_set(tmp_path / "s", base, [4, 4], "a", garbage=frozenset({5}))
     with pytest.raises(ShardError, match=r"shard-000001.tar: sample argoverse2/train/a-5"):
