@@ -18,21 +18,29 @@ from .views import WindowPair
 
 
 def _pad_windows(windows: Sequence[Scenario], history: int) -> dict[str, torch.Tensor]:
-    """Stack windows into [B, A_max, H, ...] arrays; padded agents have `agent_mask` False and all-zero data."""
-    batch, a_max = len(windows), max(w.num_agents for w in windows)
+    """Stack windows into [B, A_max, H, ...] arrays; padded agents have `agent_mask` False and all-zero data.
+
+    One assignment per window and array: concatenating first and scattering costs a second pass over the data.
+    Positions go in as separate x and y planes: copying `position[..., :2]` in one assignment makes numpy run
+    an inner loop of two elements per step, several times slower than two loops along the steps.
+    """
+    counts = [len(w.track_id) for w in windows]
+    batch, a_max = len(windows), max(counts)
     position = np.zeros((batch, a_max, history, 2), dtype=np.float32)
     heading = np.zeros((batch, a_max, history), dtype=np.float32)
     velocity = np.zeros((batch, a_max, history, 2), dtype=np.float32)
     valid = np.zeros((batch, a_max, history), dtype=bool)
-    agent_mask = np.zeros((batch, a_max), dtype=bool)
+    agent_mask = np.arange(a_max) < np.array(counts)[:, None]
     agent_type = np.zeros((batch, a_max), dtype=np.int64)
+    x, y = position[..., 0], position[..., 1]
     for b, w in enumerate(windows):
-        n = w.num_agents
-        position[b, :n] = w.position[..., :2]
+        n = counts[b]
+        xyz = w.position
+        x[b, :n] = xyz[..., 0]
+        y[b, :n] = xyz[..., 1]
         heading[b, :n] = w.heading
         velocity[b, :n] = w.velocity
         valid[b, :n] = w.valid
-        agent_mask[b, :n] = True
         agent_type[b, :n] = w.agent_type
     arrays = {"position": position, "heading": heading, "velocity": velocity, "valid": valid,
               "agent_mask": agent_mask, "agent_type": agent_type}
@@ -56,17 +64,20 @@ def collate_pairs(pairs: Sequence[WindowPair]) -> dict[str, torch.Tensor | list[
     for side in ("anchor", "target"):
         for name, value in _pad_windows([getattr(p, side) for p in pairs], history).items():
             out[f"{side}_{name}"] = value
-    counts = np.array([p.num_train_agents for p in pairs], dtype=np.int64)
+    # Fresh arrays throughout: `astype(..., copy=False)` keeps them instead of copying once more.
+    counts = np.array([len(p.train_track_ids) for p in pairs], dtype=np.int64)
     train_batch = np.repeat(np.arange(len(pairs), dtype=np.int64), counts)
-    anchor_index = np.concatenate([p.anchor_index for p in pairs]).astype(np.int64)
-    target_index = np.concatenate([p.target_index for p in pairs]).astype(np.int64)
+    anchor_index = np.concatenate([p.anchor_index for p in pairs]).astype(np.int64, copy=False)
+    target_index = np.concatenate([p.target_index for p in pairs]).astype(np.int64, copy=False)
     out["train_batch"] = torch.from_numpy(train_batch)
     out["anchor_index"] = torch.from_numpy(anchor_index)
     out["target_index"] = torch.from_numpy(target_index)
     out["anchor_flat"] = torch.from_numpy(train_batch * out["anchor_agent_mask"].shape[1] + anchor_index)
     out["target_flat"] = torch.from_numpy(train_batch * out["target_agent_mask"].shape[1] + target_index)
-    out["recon_target"] = torch.from_numpy(np.concatenate([p.recon_target for p in pairs]).astype(np.float32))
+    recon = np.concatenate([p.recon_target for p in pairs]).astype(np.float32, copy=False)
+    out["recon_target"] = torch.from_numpy(recon)
     out["gap"] = torch.from_numpy(np.repeat(np.array([p.gap for p in pairs], dtype=np.int64), counts))
-    out["dt"] = torch.tensor([p.anchor.dt for p in pairs], dtype=torch.float32)
+    # numpy rounds each float to float32 as torch.tensor does, and skips torch's slower parsing of a list.
+    out["dt"] = torch.from_numpy(np.array([p.anchor.dt for p in pairs], dtype=np.float32))
     out["scenario_id"] = [p.anchor.scenario_id for p in pairs]
     return out

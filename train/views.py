@@ -28,6 +28,9 @@ from ..schema import Scenario
 _AGENT_STEP_FIELDS = ("position", "heading", "velocity", "size", "valid")
 # Per-agent arrays ([A]); filtered by row.
 _AGENT_FIELDS = ("agent_type", "category", "is_ego", "is_focal", "is_interest", "difficulty")
+# `a.any(axis=1)` / `a.all(axis=1)` without the Python wrapper (a pair is a few microseconds of numpy calls).
+_any = np.logical_or.reduce
+_all = np.logical_and.reduce
 
 
 def num_pairs(num_steps: int, history: int, *, ordered: bool = True) -> int:
@@ -74,7 +77,7 @@ def draw_window_starts(
 
 def _window_rows(scenario: Scenario, start: int, history: int) -> np.ndarray:
     """Rows (source indices) of the agents observed at least once in [start, start+H)."""
-    return np.flatnonzero(scenario.valid[:, start:start + history].any(axis=1))
+    return _any(scenario.valid[:, start:start + history], 1).nonzero()[0]
 
 
 def window(scenario: Scenario, start: int, history: int) -> Scenario:
@@ -93,31 +96,40 @@ def window(scenario: Scenario, start: int, history: int) -> Scenario:
 
 
 def _cut(scenario: Scenario, start: int, history: int, rows: np.ndarray) -> Scenario:
-    steps = slice(start, start + history)
+    """The window of `rows` (sorted, distinct rows of `valid`) over [start, start+H); agent arrays are fresh copies.
+
+    Cost matters (two cuts per pair, once per scenario per epoch), so it avoids numpy calls: a shallow copy of the
+    fields, not `dataclasses.replace` (re-running __init__ over ~50 fields was a quarter of a pair's cost), one
+    mixed index per array instead of a slice then a gather, and, when the window keeps every agent (common with
+    complete tracks), a plain slice copy, which gives the same C-contiguous array as the gather of rows 0..A-1.
+    """
+    stop = start + history
     timestamp = scenario.start_timestamp_ns
     if timestamp:
         timestamp += int(round(start * scenario.dt * 1e9))
-    # A shallow copy of the fields, then the changed ones: `dataclasses.replace` (re-running __init__ over ~50
-    # fields) was a quarter of a pair's cost, and __post_init__ has nothing to do here (signal_state is given).
     out = object.__new__(Scenario)
     fields = out.__dict__
-    fields.update(scenario.__dict__)
+    fields.update(scenario.__dict__)  # __post_init__ has nothing to do here (signal_state is given)
+    # Sorted distinct rows of `valid`, as many as it has rows, are 0..A-1; an array of another length (an
+    # invalid scenario) still goes through the gather, so it fails or not exactly as before.
+    every = rows.size if rows.size == len(scenario.valid) else -1
     for name in _AGENT_STEP_FIELDS:
-        fields[name] = fields[name][:, steps][rows]
+        value = fields[name]
+        fields[name] = value[:, start:stop].copy() if len(value) == every else value[rows, start:stop]
     for name in _AGENT_FIELDS:
-        fields[name] = fields[name][rows]
-    fields.update(
-        track_id=[scenario.track_id[i] for i in rows],
-        signal_state=scenario.signal_state[steps],
-        num_native_steps=history,
-        current_step=history - 1,
-        horizon=history,
-        start_timestamp_ns=timestamp,
-        field_sources=dict(scenario.field_sources),
-        converter=dict(scenario.converter),
-        source_attributes={**scenario.source_attributes, "window_start": str(start),
-                           "window_history": str(history)},
-    )
+        value = fields[name]
+        fields[name] = value.copy() if len(value) == every else value[rows]
+    ids = scenario.track_id
+    fields["track_id"] = list(ids) if len(ids) == every else [ids[i] for i in rows.tolist()]
+    fields["signal_state"] = scenario.signal_state[start:stop]
+    fields["num_native_steps"] = history
+    fields["current_step"] = history - 1
+    fields["horizon"] = history
+    fields["start_timestamp_ns"] = timestamp
+    fields["field_sources"] = dict(scenario.field_sources)
+    fields["converter"] = dict(scenario.converter)
+    fields["source_attributes"] = {**scenario.source_attributes, "window_start": str(start),
+                                   "window_history": str(history)}
     return out
 
 
@@ -158,13 +170,19 @@ def agent_frame_targets(position: np.ndarray, heading: np.ndarray, target_xy: np
 
     Translate by the position, then rotate by -heading: x' = cos·dx + sin·dy, y' = -sin·dx + cos·dy.
     Computed in float64 so float32 rounding happens once.
+
+    Layout, for speed only: x and y are separate planes [2, N, H], so every numpy loop runs along H rather than
+    along a last axis of 2 (numpy's per-inner-loop cost dominated there). Each output element is still the same
+    IEEE operations in the same order (products, then one sum, then one rounding to float32), so bit-identical.
     """
-    d = target_xy.astype(np.float64) - position.astype(np.float64)[:, None, :]
-    cos = np.cos(heading.astype(np.float64))[:, None]
-    sin = np.sin(heading.astype(np.float64))[:, None]
-    out = np.empty(d.shape, dtype=np.float32)
-    out[..., 0] = cos * d[..., 0] + sin * d[..., 1]
-    out[..., 1] = -sin * d[..., 0] + cos * d[..., 1]
+    d = np.array(target_xy.transpose(2, 0, 1), dtype=np.float64, order="C")  # [2, N, H]: dx, dy planes
+    d -= position.T[:, :, None]  # float32 positions are widened exactly, as by astype
+    h = heading.astype(np.float64)
+    cos, sin = np.cos(h), np.sin(h)
+    rot = np.array(((cos, sin), (-sin, cos)))[..., None]  # [2, 2, N, 1]: rows of R(-heading)
+    prod = rot * d  # [2, 2, N, H]: prod[i, j] = rot[i, j] * d[j]
+    out = np.empty(target_xy.shape, dtype=np.float32)
+    np.add(prod[:, 0], prod[:, 1], out=out.transpose(2, 0, 1))  # x' and y', rounded once on the store
     return out
 
 
@@ -187,25 +205,40 @@ def pair_at(scenario: Scenario, start: int, target_start: int, history: int) -> 
     """The `WindowPair` for given window starts (deterministic; `sample_pair` draws the starts)."""
     if abs(target_start - start) < history:
         raise ValueError(f"windows at {start} and {target_start} of {history} steps overlap")
+    stop, target_stop = start + history, target_start + history
     valid = scenario.valid
-    in_anchor = valid[:, start:start + history]
-    in_target = valid[:, target_start:target_start + history]
-    train_rows = np.flatnonzero(in_anchor.all(axis=1) & in_target.all(axis=1))
+    in_anchor = valid[:, start:stop]
+    in_target = valid[:, target_start:target_stop]
+    train_rows = _all(in_anchor & in_target, 1).nonzero()[0]
     if train_rows.size == 0:
         return None
-    anchor = _cut(scenario, start, history, np.flatnonzero(in_anchor.any(axis=1)))
-    target = _cut(scenario, target_start, history, np.flatnonzero(in_target.any(axis=1)))
-    train_ids = [scenario.track_id[i] for i in train_rows]
-    anchor_row = {tid: i for i, tid in enumerate(anchor.track_id)}
-    target_row = {tid: i for i, tid in enumerate(target.track_id)}
-    anchor_index = np.fromiter((anchor_row[tid] for tid in train_ids), dtype=np.int64, count=len(train_ids))
-    target_index = np.fromiter((target_row[tid] for tid in train_ids), dtype=np.int64, count=len(train_ids))
-    last = history - 1
-    recon = agent_frame_targets(
-        anchor.position[anchor_index, last, :2],
-        anchor.heading[anchor_index, last],
-        target.position[target_index, :, :2],
-    )
+    anchor_rows = _any(in_anchor, 1).nonzero()[0]
+    target_rows = _any(in_target, 1).nonzero()[0]
+    anchor = _cut(scenario, start, history, anchor_rows)
+    target = _cut(scenario, target_start, history, target_rows)
+    ids = scenario.track_id
+    train_ids = [ids[i] for i in train_rows.tolist()]
+    if len(set(ids)) == len(ids):
+        # Pairing is by track id; with distinct ids, a training agent's row in a window is its rank among the
+        # window's (sorted) rows. When a window keeps only training agents, its arrays are the ones to read.
+        anchor_index = anchor_rows.searchsorted(train_rows).astype(np.int64, copy=False)
+        target_index = target_rows.searchsorted(train_rows).astype(np.int64, copy=False)
+        if anchor_rows.size == train_rows.size:
+            origin, heading = anchor.position[:, -1], anchor.heading[:, -1]
+        else:
+            origin, heading = scenario.position[train_rows, stop - 1], scenario.heading[train_rows, stop - 1]
+        if target_rows.size == train_rows.size:
+            target_xy = target.position
+        else:
+            target_xy = scenario.position[train_rows, target_start:target_stop]
+    else:  # repeated ids (an invalid scenario): keep the dict lookup, whose last row per id wins
+        anchor_row = {tid: i for i, tid in enumerate(anchor.track_id)}
+        target_row = {tid: i for i, tid in enumerate(target.track_id)}
+        anchor_index = np.fromiter((anchor_row[tid] for tid in train_ids), dtype=np.int64, count=len(train_ids))
+        target_index = np.fromiter((target_row[tid] for tid in train_ids), dtype=np.int64, count=len(train_ids))
+        origin, heading = anchor.position[anchor_index, -1], anchor.heading[anchor_index, -1]
+        target_xy = target.position[target_index]
+    recon = agent_frame_targets(origin[:, :2], heading, target_xy[..., :2])
     return WindowPair(
         anchor=anchor,
         target=target,
