@@ -98,7 +98,8 @@ def av2_copies(tmp_path_factory: pytest.TempPathFactory,
 
 
 def _invoke(app, args: Sequence[str | Path]) -> Result:  # noqa: ANN001 - a typer app
-    return CliRunner().invoke(app, [str(a) for a in args], catch_exceptions=True)
+    # Wide enough that rich never wraps an error message (they name long tmp paths) inside its box.
+    return CliRunner(env={"COLUMNS": "400"}).invoke(app, [str(a) for a in args], catch_exceptions=True)
 
 
 @pytest.fixture(scope="session")

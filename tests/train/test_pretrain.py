@@ -94,7 +94,7 @@ def test_resume_continues_exactly_with_workers(shards: str, tmp_path: Path) -> N
 
 
 def test_cli_pretrain_then_export_encoder(shards: str, tmp_path: Path) -> None:
-    runner = CliRunner()
+    runner = CliRunner(env={"COLUMNS": "400"})  # rich wraps error boxes at the terminal width: long tmp paths
     run = tmp_path / "cli-run"
     result = runner.invoke(app, ["pretrain", "--shards", shards, "--out", str(run), "--model", "tiny10",
                                  "--max-steps", "2", "--batch-size", "4", "--workers", "0", "--device", "cpu",
