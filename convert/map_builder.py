@@ -99,10 +99,14 @@ class MapBuilder:
     def build(self, origin: np.ndarray, spacing: float, tolerance: float) -> dict[str, np.ndarray]:
         counts = np.concatenate(self._counts) if self._counts else np.zeros(0, dtype=np.int64)
         offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
-        raw = np.concatenate(self._points) if self._points else np.zeros((0, 3))
+        if len(self._points) == 1:  # one block (the WOMD reader): no copy
+            raw = self._points[0]
+        else:
+            raw = np.concatenate(self._points) if self._points else np.zeros((0, 3))
         points, new_offsets = resample_polylines(raw, offsets, spacing, tolerance)
+        np.subtract(points, origin, out=points)  # resample_polylines returns a new array: ours to change
         out: dict[str, np.ndarray] = {
-            "map_points": (points - origin).astype(np.float32),
+            "map_points": points.astype(np.float32),
             "polyline_offsets": new_offsets.astype(np.int32),
         }
         for name, (dtype, _) in _ATTRS.items():

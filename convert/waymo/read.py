@@ -111,14 +111,13 @@ _FEATURES = {
     10: ("driveway", PolylineType.DRIVEWAY, 1, True),
 }
 _FEATURE_NUMBER = {name: number for number, (name, *_rest) in _FEATURES.items()}
+_POINTS_FIELD = {number: points for number, (_, _, points, _) in _FEATURES.items()}
 _SPLITTABLE = {PolylineType.LANE_CENTERLINE, PolylineType.ROAD_LINE, PolylineType.ROAD_EDGE}
 
-# Wire shapes of the fast path: MapPoint {1: x, 2: y, 3: z} doubles = 27 bytes behind a 2-byte key + length;
+# Wire shapes of the fast path: MapPoint {1: x, 2: y, 3: z} doubles = 27 bytes behind a 2-byte key + length
+# (x, y, z at bytes 3, 12, 21 of the record);
 # ObjectState {2..4: doubles, 5..10: floats, 11: bool} = 59 bytes behind key 0x1a (Track field 3) + length.
 _POINT_BYTES = 29
-_POINT_DTYPE = np.dtype({"names": ["key", "len", "tx", "x", "ty", "y", "tz", "z"],
-                         "formats": ["u1", "u1", "u1", "<f8", "u1", "<f8", "u1", "<f8"],
-                         "offsets": [0, 1, 2, 3, 11, 12, 20, 21], "itemsize": _POINT_BYTES})
 _RAW_POINT = np.dtype((np.void, _POINT_BYTES))
 _STATE_BYTES = 61
 _STATE_TAGS = ((0, 0x1A), (1, 59), (2, 0x11), (11, 0x19), (20, 0x21), (29, 0x2D), (34, 0x35), (39, 0x3D),
@@ -145,42 +144,6 @@ def _records(buf_np: np.ndarray, dtype: np.dtype) -> np.ndarray:
 # ------------------------------------------------------------------------------------------------------------
 # Wire-format walking (positions only; values come from the proto or from the numpy decode)
 # ------------------------------------------------------------------------------------------------------------
-
-
-def _fields(buf: bytes, start: int, end: int) -> list[tuple[int, int, int, int]]:
-    """(field number, key position, value start, value end) of each varint / length-delimited field of buf[start:end].
-
-    A list, and single-byte keys and lengths (nearly all of them) decoded inline: this walk runs ~2.6k times per
-    real scenario.
-    """
-    out = []
-    pos = start
-    while pos < end:
-        key_pos = pos
-        key = buf[pos]
-        pos += 1
-        if key >= 0x80:
-            key, pos = read_varint(buf, key_pos, end)
-        wire = key & 7
-        if wire == 2:
-            size = buf[pos]
-            pos += 1
-            if size >= 0x80:
-                size, pos = read_varint(buf, pos - 1, end)
-            out.append((key >> 3, key_pos, pos, pos + size))
-            pos += size
-        elif wire == 0:
-            while buf[pos] >= 0x80:
-                pos += 1
-            pos += 1
-            out.append((key >> 3, key_pos, pos, pos))
-        elif wire == 1:
-            pos += 8
-        elif wire == 5:
-            pos += 4
-        else:
-            raise ValueError(f"wire type {wire}")
-    return out
 
 
 def _first(buf: bytes, start: int, end: int, number: int) -> int:
@@ -219,27 +182,90 @@ def _first(buf: bytes, start: int, end: int, number: int) -> int:
     return -1
 
 
-def _locate(buf: bytes) -> tuple[list[tuple[int, int]], list[tuple[int, int, int]], list[tuple[int, int]]]:
-    """(first state key, payload end) per track, (oneof number, first point key, payload end) per feature, and
-    (payload start, end) per dynamic map state.
+def _locate(buf: bytes) -> tuple[list[int], list[int], list[int]]:
+    """Flat position lists: (first state key, payload end) per track, (oneof number, first point key, payload end)
+    per feature, and (payload start, end) per dynamic map state.
 
-    -1 where not found; the lists follow the proto's order of tracks, map_features and dynamic_map_states.
+    -1 where not found; the lists follow the proto's order of tracks, map_features and dynamic_map_states. The
+    walk over the record's fields and the one over each feature's fields are written out inline (no per-field
+    tuples, no per-feature call), and so are the two-byte lengths (nearly every track, feature and state): on the
+    real record this took the walk from ~0.5 to ~0.35 ms.
     """
-    track_pos: list[tuple[int, int]] = []
-    feature_pos: list[tuple[int, int, int]] = []
-    signal_pos: list[tuple[int, int]] = []
-    for number, _, start, end in _fields(buf, 0, len(buf)):
-        if number == 7:
-            signal_pos.append((start, end))
-        elif number == 2:
-            track_pos.append((_first(buf, start, end, 3), end))
-        elif number == 8:
-            found = (0, -1, -1)
-            for n, _, sub_start, sub_end in _fields(buf, start, end):
-                if n in _FEATURES:
-                    found = (n, _first(buf, sub_start, sub_end, _FEATURES[n][2]), sub_end)
-            feature_pos.append(found)
-    return track_pos, feature_pos, signal_pos
+    tracks: list[int] = []
+    features: list[int] = []
+    signals: list[int] = []
+    points_field = _POINTS_FIELD
+    end = len(buf)
+    pos = 0
+    while pos < end:
+        key_pos = pos
+        key = buf[pos]
+        pos += 1
+        if key >= 0x80:
+            key, pos = read_varint(buf, key_pos, end)
+        wire = key & 7
+        if wire == 2:
+            size = buf[pos]
+            pos += 1
+            if size >= 0x80:  # two bytes inline (tracks, features, states: 128 B..16 KiB), else the general reader
+                if pos < end and buf[pos] < 0x80:
+                    size = (size & 0x7F) | (buf[pos] << 7)
+                    pos += 1
+                else:
+                    size, pos = read_varint(buf, pos - 1, end)
+            start = pos
+            pos += size
+            number = key >> 3
+            if number == 8:  # a MapFeature: find its (last) known oneof and that one's first point
+                kind, first, kind_end = 0, -1, -1
+                sub = start
+                while sub < pos:
+                    sub_key_pos = sub
+                    sub_key = buf[sub]
+                    sub += 1
+                    if sub_key >= 0x80:
+                        sub_key, sub = read_varint(buf, sub_key_pos, pos)
+                    sub_wire = sub_key & 7
+                    if sub_wire == 2:
+                        sub_size = buf[sub]
+                        sub += 1
+                        if sub_size >= 0x80:
+                            if sub < pos and buf[sub] < 0x80:
+                                sub_size = (sub_size & 0x7F) | (buf[sub] << 7)
+                                sub += 1
+                            else:
+                                sub_size, sub = read_varint(buf, sub - 1, pos)
+                        sub_start = sub
+                        sub += sub_size
+                        field = points_field.get(sub_key >> 3)
+                        if field is not None:
+                            kind, first, kind_end = sub_key >> 3, _first(buf, sub_start, sub, field), sub
+                    elif sub_wire == 0:
+                        while buf[sub] >= 0x80:
+                            sub += 1
+                        sub += 1
+                    elif sub_wire == 1:
+                        sub += 8
+                    elif sub_wire == 5:
+                        sub += 4
+                    else:
+                        raise ValueError(f"wire type {sub_wire}")
+                features += (kind, first, kind_end)
+            elif number == 2:
+                tracks += (_first(buf, start, pos, 3), pos)
+            elif number == 7:
+                signals += (start, pos)
+        elif wire == 0:
+            while buf[pos] >= 0x80:
+                pos += 1
+            pos += 1
+        elif wire == 1:
+            pos += 8
+        elif wire == 5:
+            pos += 4
+        else:
+            raise ValueError(f"wire type {wire}")
+    return tracks, features, signals
 
 
 # ------------------------------------------------------------------------------------------------------------
@@ -247,29 +273,31 @@ def _locate(buf: bytes) -> tuple[list[tuple[int, int]], list[tuple[int, int, int
 # ------------------------------------------------------------------------------------------------------------
 
 
-def _state_starts(buf_np: np.ndarray, track_pos: list[tuple[int, int]], num_steps: int) -> np.ndarray:
+def _state_starts(buf_np: np.ndarray, track_pos: list[int], num_steps: int) -> np.ndarray:
     """Key position [A, N] of each state record, -1 for a track whose states are not one run of short records.
 
     States differ in size (an invalid state is often just center_z + valid, 13 bytes), so each position follows
     from the previous one's length byte: one numpy step per time step, over all tracks at once.
     """
-    first = np.array([p[0] for p in track_pos], dtype=np.int64)
-    ends = np.array([p[1] for p in track_pos], dtype=np.int64)
-    starts = np.zeros((len(first), num_steps), dtype=np.int64)
+    first, ends = np.array(track_pos, dtype=np.int64).reshape(-1, 2).T
+    by_step = np.empty((num_steps, len(first)), dtype=np.int64)  # filled a step (a contiguous row) at a time
     ok = first >= 0
     pos = np.where(ok, first, 0)
     limit = len(buf_np) - 64
-    for t in range(num_steps):
-        np.minimum(pos, limit, out=pos)
-        starts[:, t] = pos
-        pos += buf_np[pos + 1]
+    length_byte = buf_np[1:]  # the byte after each position
+    for t in range(num_steps):  # three numpy calls a step: this loop is most of the cost of the tracks
+        by_step[t] = pos
+        pos += np.take(length_byte, pos, mode="clip")  # past the data: padding zeros, as at `limit` itself
         pos += 2
+    # A position past `limit` stands for `limit` (from there on every step adds 2 and reads a padding zero).
+    np.minimum(by_step, limit, out=by_step)
+    starts = np.ascontiguousarray(by_step.T)
     ok &= ((buf_np[starts] == 0x1A) & (buf_np[starts + 1] < 0x80)).all(axis=1) & (pos <= ends)
     starts[~ok] = -1
     return starts
 
 
-def _track_arrays(proto: scenario_pb2.Scenario, buf_np: np.ndarray, track_pos: list[tuple[int, int]],
+def _track_arrays(proto: scenario_pb2.Scenario, buf_np: np.ndarray, track_pos: list[int],
                   num_steps: int, where: str) -> dict[str, np.ndarray]:
     """State fields as [A, N] arrays (float64 / float32 / bool), decoded in bulk where the wire shape allows.
 
@@ -288,8 +316,8 @@ def _track_arrays(proto: scenario_pb2.Scenario, buf_np: np.ndarray, track_pos: l
     out["valid"] = np.zeros((num_tracks, num_steps), dtype=bool)
     if num_tracks == 0 or num_steps == 0:
         return out
-    if len(track_pos) != num_tracks:
-        track_pos = [(-1, -1)] * num_tracks
+    if len(track_pos) != 2 * num_tracks:
+        track_pos = [-1, -1] * num_tracks
     starts = _state_starts(buf_np, track_pos, num_steps)
     flat = starts.ravel()
     raw = _records(buf_np, _RAW_STATE)[np.maximum(flat, 0)]
@@ -297,10 +325,10 @@ def _track_arrays(proto: scenario_pb2.Scenario, buf_np: np.ndarray, track_pos: l
     full = (rows[:, _STATE_TAG_COLUMNS] == _STATE_TAG_VALUES).all(axis=1) & (rows[:, 60] <= 1) & (flat >= 0)
     short_invalid = (flat >= 0) & (rows[:, 1] == 11) & (rows[:, 2] == 0x21) & (rows[:, 11] == 0x58) & \
         (rows[:, 12] == 0)
-    decoded = raw[full].view(_STATE_DTYPE)
-    a, t = np.divmod(np.flatnonzero(full), num_steps)
-    for name in (*_STATE_FIELDS, "valid"):
-        out[name][a, t] = decoded[name]
+    decoded = raw.view(_STATE_DTYPE).reshape(num_tracks, num_steps)
+    full_cells = full.reshape(num_tracks, num_steps)
+    for name in (*_STATE_FIELDS, "valid"):  # a masked copy: several times faster than a 2-D fancy assignment
+        np.copyto(out[name], decoded[name], where=full_cells, casting="unsafe")
     slow = ~(full | short_invalid)
     for cell in np.flatnonzero(slow).tolist():  # the general path: through the message objects
         a, t = divmod(cell, num_steps)
@@ -322,19 +350,20 @@ def _lookup(table: np.ndarray, values: np.ndarray, fallback: int) -> np.ndarray:
     return np.where(inside, table[np.where(inside, values, 0)], fallback).astype(np.uint8)
 
 
-_NO_LINKS = (0,) * 7
-
-
 def _scan_features(features) -> dict[str, list]:  # noqa: ANN001 - a protobuf repeated container
     """Everything read per feature through the proto, in one pass into flat lists.
 
-    Kind, point count, id, type, speed limit, stop-sign position, and every link target with 7 counts per feature
-    (one per EdgeType, in EdgeType order, which is also the order links are listed in): the map is then built with
-    numpy. Building link tuples feature by feature was, measured, more than half of a real scenario's time.
+    Kind, point count, id, type, speed limit, stop-sign position, and every link target with 7 counts per linked
+    feature (`linked`: lanes and stop signs; one count per EdgeType, in EdgeType order, which is also the order
+    links are listed in): the map is then built with numpy. Building link tuples feature by feature was, measured,
+    more than half of a real scenario's time. What is left is mostly upb making a Python object for every lane
+    neighbour and boundary segment (~0.6 us each); an empty repeated field is not iterated.
     """
-    kinds, counts, ids, sub_type, speed, targets, link_counts, stops = [], [], [], [], [], [], [], []
+    kinds, counts, ids, sub_type, speed, targets, linked, link_counts, stops = [], [], [], [], [], [], [], [], []
+    number = _FEATURE_NUMBER
+    extend = targets.extend
     for i, f in enumerate(features):
-        kind = _FEATURE_NUMBER.get(f.WhichOneof("feature_data"), 0)
+        kind = number.get(f.WhichOneof("feature_data"), 0)
         kinds.append(kind)
         ids.append(f.id)
         if kind == 3:
@@ -344,15 +373,26 @@ def _scan_features(features) -> dict[str, list]:  # noqa: ANN001 - a protobuf re
             speed.append(lane.speed_limit_mph)
             entry, exit_, left_n, right_n = lane.entry_lanes, lane.exit_lanes, lane.left_neighbors, lane.right_neighbors
             left_b, right_b = lane.left_boundaries, lane.right_boundaries
-            targets.extend(entry)
-            targets.extend(exit_)
-            targets.extend([n.feature_id for n in left_n])
-            targets.extend([n.feature_id for n in right_n])
-            targets.extend([b.boundary_feature_id for b in left_b])
-            targets.extend([b.boundary_feature_id for b in right_b])
+            extend(entry)
+            extend(exit_)
+            if left_n:
+                extend([n.feature_id for n in left_n])
+            if right_n:
+                extend([n.feature_id for n in right_n])
+            if left_b:
+                extend([b.boundary_feature_id for b in left_b])
+            if right_b:
+                extend([b.boundary_feature_id for b in right_b])
+            linked.append(i)
             link_counts.extend((len(entry), len(exit_), len(left_n), len(right_n), len(left_b), len(right_b), 0))
             continue
         speed.append(0.0)
+        if kind == 4 or kind == 5:
+            message = f.road_line if kind == 4 else f.road_edge
+            counts.append(len(message.polyline))
+            sub_type.append(message.type)
+            continue
+        sub_type.append(0)
         if kind == 7:
             stop = f.stop_sign
             has_position = stop.HasField("position")
@@ -360,32 +400,28 @@ def _scan_features(features) -> dict[str, list]:  # noqa: ANN001 - a protobuf re
             if has_position:
                 p = stop.position
                 stops.append((i, p.x, p.y, p.z))
-            sub_type.append(0)
             lanes = stop.lane
-            targets.extend(lanes)
+            extend(lanes)
+            linked.append(i)
             link_counts.extend((0, 0, 0, 0, 0, 0, len(lanes)))
-            continue
-        link_counts.extend(_NO_LINKS)
-        if kind == 4 or kind == 5:
-            message = f.road_line if kind == 4 else f.road_edge
-            counts.append(len(message.polyline))
-            sub_type.append(message.type)
         elif kind:
             counts.append(len(getattr(f, _FEATURES[kind][0]).polygon))
-            sub_type.append(0)
         else:
             counts.append(0)
-            sub_type.append(0)
     return {"kinds": kinds, "counts": counts, "ids": ids, "sub_type": sub_type, "speed": speed,
-            "targets": targets, "link_counts": link_counts, "stops": stops}
+            "targets": targets, "linked": linked, "link_counts": link_counts, "stops": stops}
 
 
-def _feature_points(features, buf_np: np.ndarray, feature_pos: list[tuple[int, int, int]],  # noqa: ANN001
+def _feature_points(features, buf_np: np.ndarray, feature_pos: list[int],  # noqa: ANN001
                     kinds: np.ndarray, counts: np.ndarray, stops: list[tuple[int, float, float, float]]
                     ) -> np.ndarray:
-    """World points [P,3] of every feature in order (`counts` each), decoded in bulk where the wire shape allows."""
+    """World points [P,3] of every feature in order (`counts` each), decoded in bulk where the wire shape allows.
+
+    The decoded points and the few others (stop signs, features read through the proto) are stacked and put in
+    feature order with one row gather: a 2-D fancy assignment of ~20k rows cost more than all the decoding.
+    """
     n = len(kinds)
-    if len(feature_pos) == n and n:
+    if len(feature_pos) == 3 * n and n:
         pos = np.array(feature_pos, dtype=np.int64).reshape(n, 3)
         fast = (pos[:, 0] == kinds) & (pos[:, 1] >= 0) & (kinds != 7) & (counts > 0)
         first, ends = pos[:, 1], pos[:, 2]
@@ -393,63 +429,78 @@ def _feature_points(features, buf_np: np.ndarray, feature_pos: list[tuple[int, i
     else:
         fast = np.zeros(n, dtype=bool)
         first = np.full(n, -1, dtype=np.int64)
-    total = int(counts.sum())
-    offsets = np.concatenate([[0], np.cumsum(counts)])
-    points = np.zeros((total, 3), dtype=np.float64)
+    offsets = np.zeros(n + 1, dtype=np.int64)
+    np.cumsum(counts, out=offsets[1:])
+    total = int(offsets[-1])
+    decoded = np.zeros((0, 3))
     if fast.any():
         fc = counts[fast]
-        local = np.arange(int(fc.sum())) - np.repeat(np.cumsum(fc) - fc, fc)
-        starts = np.repeat(first[fast], fc) + _POINT_BYTES * local
+        fast_start = np.cumsum(fc) - fc  # each fast feature's first row among the decoded points
+        starts = np.repeat(first[fast] - _POINT_BYTES * fast_start, fc)
+        starts += _POINT_BYTES * np.arange(len(starts))
         raw = _records(buf_np, _RAW_POINT)[starts]  # a void gather: ~8x faster than one of the structured dtype
         rows = raw.view(np.uint8).reshape(len(starts), _POINT_BYTES)
         ok = (rows[:, 1] == 27) & (rows[:, 2] == 0x09) & (rows[:, 11] == 0x11) & (rows[:, 20] == 0x19)
-        ok &= rows[:, 0] == buf_np[np.repeat(first[fast], fc)]
-        feature_ok = np.logical_and.reduceat(ok, np.cumsum(fc) - fc) if len(ok) else ok
-        decoded = raw.view(_POINT_DTYPE)
-        dest = np.repeat(offsets[:-1][fast], fc) + local
+        ok &= rows[:, 0] == np.repeat(buf_np[first[fast]], fc)
+        feature_ok = np.logical_and.reduceat(ok, fast_start)
         if not feature_ok.all():
-            keep = np.repeat(feature_ok, fc)
-            decoded, dest = decoded[keep], dest[keep]
+            raw = raw[np.repeat(feature_ok, fc)]
             fast[np.flatnonzero(fast)[~feature_ok]] = False
-        points[dest] = np.stack([decoded["x"], decoded["y"], decoded["z"]], axis=1)
-    for i, x, y, z in stops:
-        points[offsets[i]] = (x, y, z)
-    for i in np.flatnonzero(~fast & (counts > 0) & (kinds != 7)).tolist():  # the general path: the proto objects
+        if len(raw):  # x, y, z of each (contiguous) record as one [n,3] strided view; the copy is aligned
+            decoded = np.ndarray((len(raw), 3), dtype="<f8", buffer=raw, offset=3, strides=(_POINT_BYTES, 9)).copy()
+    other = np.flatnonzero(~fast & (counts > 0))
+    if not len(other):
+        return decoded
+    extra = [(x, y, z) for _, x, y, z in stops]
+    for i in other[kinds[other] != 7].tolist():  # the general path: the proto objects
         name, _, _, polygon = _FEATURES[int(kinds[i])]
         message = getattr(features[i], name)
-        pts = message.polygon if polygon else message.polyline
-        points[offsets[i]:offsets[i + 1]] = [(p.x, p.y, p.z) for p in pts]
-    return points
+        extra.extend([(p.x, p.y, p.z) for p in (message.polygon if polygon else message.polyline)])
+    # Row sources: decoded points in feature order, then stop signs (in order), then the proto-read features.
+    other = np.concatenate([np.array([i for i, *_ in stops], dtype=np.int64), other[kinds[other] != 7]])
+    source = np.zeros(n, dtype=np.int64)
+    source[fast] = np.cumsum(counts[fast]) - counts[fast]
+    source[other] = len(decoded) + np.cumsum(counts[other]) - counts[other]
+    row = np.repeat(source - offsets[:-1], counts)
+    row += np.arange(total)
+    return np.take(np.concatenate([decoded, np.array(extra, dtype=np.float64).reshape(-1, 3)]), row, axis=0)
 
 
-def _pieces(points: np.ndarray, counts: np.ndarray, kinds: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Point index [P'] into `points`, points per polyline, feature of each polyline (gap splits, closed polygons)."""
+def _pieces(points: np.ndarray, counts: np.ndarray, kinds: np.ndarray
+            ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Points [P',3] in polyline order (closed polygons repeat their first point), points per polyline, and the
+    feature of each polyline (gap splits)."""
     polygon = (kinds >= 8) & (kinds <= 10)
     offsets = np.concatenate([[0], np.cumsum(counts)])
     starts, lasts = offsets[:-1], offsets[1:] - 1
     close = polygon & (counts >= 2)
     if close.any():
-        same = np.all(points[np.minimum(starts, len(points) - 1)] == points[np.maximum(lasts, 0)], axis=1)
+        same = np.all(np.take(points, np.minimum(starts, len(points) - 1), axis=0)
+                      == np.take(points, np.maximum(lasts, 0), axis=0), axis=1)
         close &= ~same
     out_counts = counts + close
     total = int(out_counts.sum())
     out_starts = np.cumsum(out_counts) - out_counts
     feature_of = np.repeat(np.arange(len(counts)), out_counts)
-    local = np.arange(total) - out_starts[feature_of]
-    index = starts[feature_of] + local
+    index = np.repeat(starts - out_starts, out_counts)
+    index += np.arange(total)
     index[out_starts[close] + counts[close]] = starts[close]  # the closing point repeats the first
+    pts = np.take(points, index, axis=0)
     # Breaks: a new feature, or a gap inside a splittable feature, starts a polyline.
     breaks = np.zeros(total, dtype=bool)
     breaks[out_starts[out_counts > 0]] = True
     if total:
-        pts = points[index]
-        step = np.diff(pts[:, :2], axis=0)
-        gap = np.einsum("ij,ij->i", step, step) > GAP_SPLIT_M ** 2
+        dx = np.diff(pts[:, 0])
+        dy = np.diff(pts[:, 1])
+        dx *= dx
+        dy *= dy
+        dx += dy  # the squared planar step (the same sum as a row-wise dot product of two columns)
+        gap = dx > GAP_SPLIT_M ** 2
         splittable = ((kinds >= 3) & (kinds <= 5))[feature_of]
         breaks[1:] |= gap & (feature_of[1:] == feature_of[:-1]) & splittable[1:]
     piece_start = np.flatnonzero(breaks)
     piece_counts = np.diff(np.append(piece_start, total))
-    return index, piece_counts, feature_of[piece_start]
+    return pts, piece_counts, feature_of[piece_start]
 
 
 def _expand(a0: np.ndarray, na: np.ndarray, b0: np.ndarray, nb: np.ndarray
@@ -462,7 +513,7 @@ def _expand(a0: np.ndarray, na: np.ndarray, b0: np.ndarray, nb: np.ndarray
     return a0[row] + q // nb_row, b0[row] + q % nb_row, row
 
 
-def build_map(proto: scenario_pb2.Scenario, buf: bytes, buf_np: np.ndarray, feature_pos: list[tuple[int, int, int]],
+def build_map(proto: scenario_pb2.Scenario, buf: bytes, buf_np: np.ndarray, feature_pos: list[int],
               origin: np.ndarray, config: ConvertConfig, where: str) -> dict[str, np.ndarray]:
     features = proto.map_features
     scan = _scan_features(features)
@@ -476,10 +527,9 @@ def build_map(proto: scenario_pb2.Scenario, buf: bytes, buf_np: np.ndarray, feat
     sub_type = np.array(scan["sub_type"], dtype=np.int64)[kept]
     speed_mph = np.array(scan["speed"], dtype=np.float64)[kept]
     ids = np.array(scan["ids"], dtype=np.int64)[kept]
-    if not keep.all():
-        points = points[np.repeat(keep, counts)]
+    # A dropped feature has no points (counts 0), so the points need no selection.
     kinds, counts = kinds[kept], counts[kept]
-    index, piece_counts, piece_feature = _pieces(points, counts, kinds)
+    points, piece_counts, piece_feature = _pieces(points, counts, kinds)
     n_features = len(kept)
     ptype = np.zeros(n_features, dtype=np.uint8)
     for number, (_, polyline_type, _, _) in _FEATURES.items():
@@ -490,7 +540,7 @@ def build_map(proto: scenario_pb2.Scenario, buf: bytes, buf_np: np.ndarray, feat
     speed = np.where((kinds == 3) & (speed_mph > 0), speed_mph * MPH_TO_MPS, np.nan).astype(np.float32)
 
     builder = MapBuilder()
-    builder.extend(points[index], piece_counts, ptype[piece_feature], ids[piece_feature],
+    builder.extend(points, piece_counts, ptype[piece_feature], ids[piece_feature],
                    lane_type=lane_type[piece_feature], mark_type=mark_type[piece_feature],
                    road_edge_type=edge_type[piece_feature], speed_limit_mps=speed[piece_feature])
     n_pieces = len(piece_feature)
@@ -509,8 +559,10 @@ def build_map(proto: scenario_pb2.Scenario, buf: bytes, buf_np: np.ndarray, feat
         builder.link_typed(piece + is_pred, np.where(is_pred, _PRED, _SUCC), piece + 1 - is_pred)
     # Each link target once per (feature, relation), in first-seen order.
     position = np.cumsum(keep) - 1  # source feature index -> kept position
-    link_counts = np.array(scan["link_counts"], dtype=np.int64)
     num_features = len(keep)
+    link_counts = np.zeros((num_features, 7), dtype=np.int64)
+    link_counts[scan["linked"]] = np.array(scan["link_counts"], dtype=np.int64).reshape(-1, 7)
+    link_counts = link_counts.ravel()
     link_feature = np.repeat(np.repeat(np.arange(num_features), 7), link_counts)
     relation = np.repeat(np.tile(np.arange(7), num_features), link_counts)
     target = np.array(scan["targets"], dtype=np.int64)
@@ -561,37 +613,68 @@ _STOP_DTYPE = np.dtype({"names": ["x", "y", "z"], "formats": ["<f8"] * 3, "offse
 _RAW_STOP = np.dtype((np.void, 27))
 
 
-def _lane_states_fast(buf_np: np.ndarray, spans: list[tuple[int, int]], num_steps: int
+def _repeated_layout(buf_np: np.ndarray, start: np.ndarray, end: np.ndarray) -> np.ndarray | None:
+    """Lane-state record positions [S, K] where every step's records have the byte layout of the first step's
+    (the same lanes in the same order, so the same record lengths: usual, as signals change state, not number);
+    else None.
+
+    One short walk over the first step gives the layout; a record's position follows from its predecessor's
+    position and length byte, so where every step has the first step's payload size and every record the first
+    step's length byte, these are exactly the positions that the step-by-step walk would find.
+    """
+    limit = len(buf_np) - 64
+    if not len(start) or end.max() > limit:
+        return None
+    width = end - start
+    if width[0] <= 0 or (width != width[0]).any():
+        return None
+    layout = []
+    pos, stop = int(start[0]), int(end[0])
+    while pos < stop and len(layout) <= 4096:
+        layout.append(pos)
+        pos += 2 + int(buf_np[pos + 1])
+    if pos != stop:
+        return None
+    table = np.add.outer(start, np.array(layout, dtype=np.int64) - start[0])
+    if not (buf_np[table + 1] == buf_np[table[0] + 1]).all():
+        return None
+    return table
+
+
+def _lane_states_fast(buf_np: np.ndarray, spans: list[int], num_steps: int
                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
     """(lane, state, stop point [K,3]) of every lane state in step order and lane states per step, decoded from the
-    record bytes; None unless every record has exactly the common shape (then the proto is read instead).
+    record bytes (`spans`: payload start, end per step, flat); None unless every record has exactly the common
+    shape (then the proto is read instead).
 
     Like the track states: one numpy step per lane-state index, over all time steps at once.
     """
-    spans = spans[:num_steps]
-    start = np.array([a for a, _ in spans], dtype=np.int64)
-    end = np.array([b for _, b in spans], dtype=np.int64)
+    spans = np.array(spans[:2 * num_steps], dtype=np.int64).reshape(-1, 2)
+    start, end = spans[:, 0], spans[:, 1]
     limit = len(buf_np) - 64
-    pos = start.copy()
-    rows = []
-    active = pos < end
-    while active.any():
-        if len(rows) > 4096:
-            return None
-        at = np.minimum(pos, limit)
-        rows.append(np.where(active, at, -1))
-        pos = np.where(active, at + 2 + buf_np[at + 1], pos)
+    table = _repeated_layout(buf_np, start, end)
+    if table is None:
+        pos = start.copy()
+        rows = []
         active = pos < end
-    if (pos != end).any():
-        return None
-    table = np.stack(rows, axis=1) if rows else np.zeros((len(spans), 0), dtype=np.int64)
+        while active.any():
+            if len(rows) > 4096:
+                return None
+            at = np.minimum(pos, limit)
+            rows.append(np.where(active, at, -1))
+            pos = np.where(active, at + 2 + buf_np[at + 1], pos)
+            active = pos < end
+        if (pos != end).any():
+            return None
+        table = np.stack(rows, axis=1) if rows else np.zeros((len(spans), 0), dtype=np.int64)
     present = table >= 0
     p = table[present]  # record positions, step-major
     length = buf_np[p + 1].astype(np.int64)
     n = length - 32  # bytes of the lane id varint
     ok = (buf_np[p] == 0x0A) & (length < 0x80) & (buf_np[p + 2] == 0x08) & (n >= 1) & (n <= 9)
     lane = np.zeros(len(p), dtype=np.int64)
-    for j in range(9):
+    # Byte j of every id at once, up to the longest id only: the bytes past an id's own change nothing.
+    for j in range(int(np.clip(n.max(), 0, 9)) if len(n) else 0):
         byte = buf_np[p + 3 + j].astype(np.int64)
         inside = j < n
         ok &= ~inside | ((byte >= 0x80) == (j < n - 1))
@@ -606,13 +689,13 @@ def _lane_states_fast(buf_np: np.ndarray, spans: list[tuple[int, int]], num_step
     return lane, buf_np[q + 1].astype(np.int64), stops, present.sum(axis=1)
 
 
-def _signals(proto: scenario_pb2.Scenario, buf_np: np.ndarray, signal_pos: list[tuple[int, int]],
+def _signals(proto: scenario_pb2.Scenario, buf_np: np.ndarray, signal_pos: list[int],
              lane_piece: dict[int, int], origin: np.ndarray, horizon: int, num_steps: int
              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
     """Signal columns in order of first appearance: lane states decoded in bulk where the wire shape allows,
     else read from the proto in one flat pass; the rest is numpy."""
     steps = proto.dynamic_map_states
-    fast = _lane_states_fast(buf_np, signal_pos, num_steps) if len(signal_pos) == len(steps) else None
+    fast = _lane_states_fast(buf_np, signal_pos, num_steps) if len(signal_pos) == 2 * len(steps) else None
     if fast is not None:
         lane, states, all_stops, per_step = fast
         return _signal_arrays(lane, states, per_step, lambda i: tuple(all_stops[i].tolist()), lane_piece, origin,
@@ -743,8 +826,8 @@ def scenario_from_proto(data: bytes, split: str, config: ConvertConfig, where: s
     if not valid[sdc, current]:
         raise SkipScenario("sdc not valid at the current step", f"{where}: scenario {sid}")
     fields = ("center_x", "center_y", "center_z", "heading", "velocity_x", "velocity_y", "length", "width", "height")
-    for name in fields:
-        if not np.isfinite(s[name][valid]).all():
+    for name in fields:  # all values first (cheap); the valid ones only where some value is not finite
+        if not np.isfinite(s[name]).all() and not np.isfinite(s[name][valid]).all():
             a, t = np.argwhere(valid & ~np.isfinite(s[name]))[0].tolist()
             raise SkipScenario("non-finite values", f"{where}: track {proto.tracks[a].id} step {t} {name}")
     origin = np.array([s["center_x"][sdc, current], s["center_y"][sdc, current], s["center_z"][sdc, current]])

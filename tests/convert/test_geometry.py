@@ -75,3 +75,35 @@ def test_coarse_tolerance_cuts_corners_fine_tolerance_does_not():
     assert point_to_polyline(curve, coarse)[0].max() > 0.01
     assert point_to_polyline(curve, fine)[0].max() <= 0.01 + 1e-9
     assert len(fine) > len(coarse)
+
+
+def _arcs(rng: np.random.Generator, count: int) -> list[np.ndarray]:
+    """Circular arcs with radii around the one at which equal spacing just leaves the tolerance (redo passes)."""
+    lines = []
+    for _ in range(count):
+        radius, n, step = rng.uniform(0.5, 6.0), int(rng.integers(3, 60)), rng.uniform(0.1, 1.0)
+        turn = np.cumsum(np.full(n, step / radius)) * rng.choice([-1, 1])
+        line = np.stack([radius * np.cos(turn), radius * np.sin(turn), rng.normal(0, 0.001, n)], 1)
+        lines.append(line + rng.uniform(-1, 1, 3) * rng.choice([1e2, 1e4, 1e6]))
+    return lines
+
+
+@pytest.mark.parametrize("spacing,tolerance", [(0.5, 0.01), (1.0, 0.05), (2.0, 0.05), (2.0, 0.3)])
+def test_first_pass_shortcuts_change_no_value(spacing, tolerance):
+    """The first pass on the source arrays and the bound that skips most exact vertex deviations give the same
+    bits as the gathered copy with every deviation computed, which is what a non-finite point forces: a NaN
+    single-point polyline appended at the end leaves every other polyline's arc (and output) as it was."""
+    rng = np.random.default_rng(int(spacing * 100 + tolerance * 1000))
+    lines = _arcs(rng, 40) + random_polylines(rng, 40)
+    rng.shuffle(lines)
+    points = np.concatenate(lines)
+    offsets = np.concatenate([[0], np.cumsum([len(x) for x in lines])])
+    out, out_offsets = resample_polylines(points, offsets, spacing, tolerance)
+    slow, slow_offsets = resample_polylines(np.concatenate([points, [[np.nan] * 3]]),
+                                            np.append(offsets, offsets[-1] + 1), spacing, tolerance)
+    assert np.array_equal(slow_offsets[:-1], out_offsets) and slow_offsets[-1] == len(out) + 1
+    assert np.array_equal(slow[:-1].view(np.uint64), out.view(np.uint64))
+    assert np.isnan(slow[-1]).all()
+    source_to_res = max(point_to_polyline(line, out[out_offsets[i]:out_offsets[i + 1]])[0].max()
+                        for i, line in enumerate(lines))
+    assert source_to_res <= tolerance + 1e-9

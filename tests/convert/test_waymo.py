@@ -334,3 +334,77 @@ def _span(item: str) -> tuple[str, int, int, int]:
 
     path, index, offset, length, _ = parse_item(item)
     return path, offset, length, index
+
+
+def test_features_off_the_fast_path_mix_with_decoded_ones(sample_dir: Path, monkeypatch) -> None:  # noqa: ANN001
+    """Lanes, road edges and crosswalks with a point lacking z (not the common wire shape) are read through the
+    proto while the other features are decoded from the bytes; stop signs come from the proto too. The points,
+    put back in feature order, equal those of the all-proto path."""
+    from smartpretrain.convert.waymo import read as womd_read
+
+    records = []
+    for item in discover(sample_dir)["training"]:
+        proto = scenario_pb2.Scenario.FromString(tfrecord.read_record(*_span(item)))
+        changed = Counter()
+        for feature in proto.map_features:
+            kind = feature.WhichOneof("feature_data")
+            points = _feature_points(feature)
+            if kind in ("lane", "road_edge", "crosswalk") and changed[kind] < 2 and len(points) > 2:
+                points[1].ClearField("z")
+                changed[kind] += 1
+        assert sum(changed.values()) >= 3
+        records.append(proto.SerializeToString())
+    fast = [scenario_from_proto(record, "training", CONFIG_ALL)[0] for record in records]
+    assert any((sc.polyline_type == PolylineType.STOP_SIGN).any() for sc in fast)
+
+    def fail(buf: bytes) -> None:
+        raise ValueError("walker off")
+
+    monkeypatch.setattr(womd_read, "_locate", fail)
+    for record, a in zip(records, fast):
+        b = scenario_from_proto(record, "training", CONFIG_ALL)[0]
+        for name in ("map_points", "polyline_offsets", "polyline_type", "polyline_source_id", "edge_index",
+                     "edge_type"):
+            assert np.array_equal(getattr(a, name), getattr(b, name)), name
+
+
+
+def test_signal_steps_of_different_layouts(sample_dir: Path, monkeypatch) -> None:  # noqa: ANN001
+    """Steps whose lane states differ from the first step's take the step-by-step walk instead of the first step's
+    layout: one more state at the end of a step, or (same payload size) one lane id a byte longer and the next a
+    byte shorter. Both equal the proto path."""
+    from smartpretrain.convert.waymo import read as womd_read
+
+    item = discover(sample_dir)["training"][0]
+    record = tfrecord.read_record(*_span(item))
+    appended = scenario_pb2.Scenario.FromString(record)
+    extra = appended.dynamic_map_states[3].lane_states.add()
+    extra.CopyFrom(appended.dynamic_map_states[3].lane_states[0])
+    extra.lane = 2**40 + 9  # a lane not in the map: dropped, counted
+    shifted = scenario_pb2.Scenario.FromString(record)
+    first, second = shifted.dynamic_map_states[7].lane_states[:2]
+    assert second.lane >= 128
+    first.lane, second.lane = first.lane * 128, second.lane // 128
+    records = [record, appended.SerializeToString(), shifted.SerializeToString()]
+    assert len(records[2]) == len(record)
+    seen = []
+    layout = womd_read._repeated_layout
+
+    def recorded(*args):  # noqa: ANN002, ANN202
+        seen.append(layout(*args))
+        return seen[-1]
+
+    monkeypatch.setattr(womd_read, "_repeated_layout", recorded)
+    fast = [scenario_from_proto(r, "training", CONFIG_ALL)[0] for r in records]
+    assert seen[0] is not None and seen[1] is None and seen[2] is None  # the common layout, then the walk
+
+    def fail(buf: bytes) -> None:
+        raise ValueError("walker off")
+
+    monkeypatch.setattr(womd_read, "_locate", fail)
+    for r, a in zip(records, fast):
+        b = scenario_from_proto(r, "training", CONFIG_ALL)[0]
+        for name in ("signal_lane", "signal_stop_point", "signal_state"):
+            assert np.array_equal(getattr(a, name), getattr(b, name)), name
+        assert a.source_attributes == b.source_attributes
+    assert fast[1].source_attributes.get("signals_without_lane") == "1"
