@@ -1,5 +1,6 @@
 """Streaming throughput: ShardStream vs a raw sequential tarfile read of the same members (the limit), and window
-pairs/s with targets (collated in the workers) through DataLoader with 0/1/2 workers.
+pairs/s with targets (collated in the workers) through DataLoader with 0/1/2 workers. Pair rates are steady-state
+(from the first batch on; the time to the first batch, worker start-up included, is printed beside them).
 
 Usage: .venv/bin/python bench/stream.py [--scenarios 400] [--history 50]
 Targets (issue 4): pairs/s in one process >= 0.25x the raw member read; 2 workers >= 1.6x one.
@@ -9,9 +10,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import hashlib
-import io
-import json
 import tarfile
 import tempfile
 import time
@@ -24,6 +22,7 @@ from smartpretrain.convert.config import ConvertConfig
 from smartpretrain.convert.writer import convert_split
 from smartpretrain.schema import SCHEMA_VERSION
 from smartpretrain.schema.codec import DEFAULT_CODEC, encode
+from smartpretrain.schema.setio import SetWriter
 from smartpretrain.schema.shards import iter_scenarios
 from smartpretrain.train.collate import collate_pairs
 from smartpretrain.train.loader import BatchLoader
@@ -41,25 +40,13 @@ def make_shards(root: Path, scenarios: int, distinct: int, shard_size: int, code
         convert_split(items, root / "conv", "train", ConvertConfig("argoverse2", shard_size=64), progress=False)
     base = [s.scenario for s in iter_scenarios(root / "conv")]
     out = root / name
-    out.mkdir()
-    entries = []
-    for index, first in enumerate(range(0, scenarios, shard_size)):
-        buffer, members = io.BytesIO(), []
-        with tarfile.open(fileobj=buffer, mode="w", format=tarfile.PAX_FORMAT) as tar:
-            for n in range(first, min(first + shard_size, scenarios)):
-                blob = encode(dataclasses.replace(base[n % len(base)], scenario_id=f"copy-{n}"), codec)
-                info = tarfile.TarInfo(f"argoverse2/train/copy-{n}.scenario.msgpack")
-                info.size = len(blob)
-                tar.addfile(info, io.BytesIO(blob))
-                members.append([info.name, tar.offset - len(blob) - (-len(blob) % tarfile.BLOCKSIZE), len(blob)])
-        data = buffer.getvalue()
-        (out / f"shard-{index:06d}.tar").write_bytes(data)
-        (out / f"shard-{index:06d}.json").write_text(json.dumps({"members": members}))
-        entries.append({"path": f"shard-{index:06d}.tar", "count": len(members), "bytes": len(data),
-                        "sha256": hashlib.sha256(data).hexdigest(), "index": f"shard-{index:06d}.json"})
-    manifest = {"format": "smartpretrain.shards", "schema_version": SCHEMA_VERSION, "codec": codec,
-                "dataset": "argoverse2", "split": "train", "counts": {"written": scenarios}, "shards": entries}
-    (out / "manifest.json").write_text(json.dumps(manifest))
+    # SetWriter: the converter's shard layout, records with member sha256s, manifest with index_sha256.
+    writer = SetWriter(out, shard_size)
+    for n in range(scenarios):
+        copy = dataclasses.replace(base[n % len(base)], scenario_id=f"copy-{n}")
+        writer.add(f"argoverse2/train/copy-{n}", encode(copy, codec))
+    writer.finish({"format": "smartpretrain.shards", "schema_version": SCHEMA_VERSION, "codec": codec,
+                   "dataset": "argoverse2", "split": "train"})
     return out
 
 
@@ -86,6 +73,23 @@ class Pairs(IterableDataset):
             pair = sample_pair(scenario, self.history, rng)
             if pair is not None:
                 yield pair
+
+
+def steady_rate(loader: BatchLoader, repeats: int = 3) -> tuple[float, float]:
+    """(pairs/s after the first batch, seconds to the first batch): worker start-up (fork, imports, first shard
+    read) is paid once per epoch, so at scale the steady rate is what a trainer sees; both are printed."""
+    best, first_best = 0.0, float("inf")
+    for _ in range(repeats):
+        start = time.perf_counter()
+        first_at, after_first = None, 0
+        for batch in loader:
+            if first_at is None:
+                first_at = time.perf_counter()
+            else:
+                after_first += len(batch["scenario_id"])
+        best = max(best, after_first / (time.perf_counter() - first_at))
+        first_best = min(first_best, first_at - start)
+    return best, first_best
 
 
 def rate(fn, repeats: int = 3) -> tuple[float, int]:  # noqa: ANN001 - a callable returning a count
@@ -127,14 +131,15 @@ def main() -> None:
             # Collate in the workers, as a trainer does; BatchLoader hands batches over as pickled numpy arrays.
             loader = BatchLoader(Pairs(stream, args.history), batch_size=args.batch_size, num_workers=workers,
                                  collate_fn=collate_pairs)
-            pairs, _ = rate(lambda loader=loader: sum(len(b["scenario_id"]) for b in loader))
+            pairs, first = steady_rate(loader)
             one = pairs if workers == 1 else one
             extra = f", {pairs / one:.2f}x 1 worker" if workers == 2 else ""
-            print(f"pairs with targets, {workers} workers {pairs:9.0f} pairs/s      ({pairs / raw:.2f}x raw{extra})")
+            print(f"pairs with targets, {workers} workers {pairs:9.0f} pairs/s      ({pairs / raw:.2f}x raw{extra}; "
+                  f"first batch after {first:.2f} s)")
             if workers == 1:
                 plain = DataLoader(Pairs(stream, args.history), batch_size=args.batch_size, num_workers=1,
                                    collate_fn=collate_pairs)
-                torch_path, _ = rate(lambda plain=plain: sum(len(b["scenario_id"]) for b in plain))
+                torch_path, _ = steady_rate(plain)
                 print(f"  (plain DataLoader, 1 worker {torch_path:9.0f} pairs/s: tensors through shared memory)")
 
 

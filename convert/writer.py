@@ -23,7 +23,7 @@ from tqdm import tqdm
 
 from ..schema import AgentType, ValidationError, encode, validate
 from ..schema.manifest import MANIFEST_FORMAT, MANIFEST_NAME, SKIPPED_NAME, member_name
-from ..schema.setio import atomic_write, record_name, shard_name, tar_bytes
+from ..schema.setio import atomic_write, member_digests, record_entry, record_name, shard_name, tar_bytes, write_record
 from ..schema.setio import sample_key as shard_key
 from .config import ConvertConfig
 from .datasets import get_format
@@ -97,9 +97,9 @@ def convert_shard(task: ShardTask) -> dict:
         "tracks": stats.as_dict(),
         "agents_by_type": dict(sorted(agent_types.items())),
         "members": index,
+        "member_sha256": member_digests(members),
     }
-    atomic_write(out_dir / record_name(task.index), json.dumps(record, indent=1).encode())
-    return record
+    return write_record(out_dir / record_name(task.index), record)
 
 
 def load_done_record(out_dir: Path, index: int, config: ConvertConfig, items: tuple[str, ...]) -> dict | None:
@@ -108,9 +108,11 @@ def load_done_record(out_dir: Path, index: int, config: ConvertConfig, items: tu
     if not record_path.is_file() or not shard_path.is_file():
         return None
     try:
-        record = json.loads(record_path.read_text())
+        record_bytes = record_path.read_bytes()
+        record = json.loads(record_bytes)
     except (OSError, ValueError):
         return None
+    record["record_sha256"] = hashlib.sha256(record_bytes).hexdigest()
     if record.get("config_hash") != config.digest():
         raise OutputConflict(
             f"{out_dir} holds shards made with another converter config (hash {record.get('config_hash')}, "
@@ -148,8 +150,7 @@ def build_manifest(dataset: str, split: str, config: ConvertConfig, records: lis
         "skip_reasons": dict(sorted(reasons.items())),
         "tracks": stats.as_dict(),
         "agents_by_type": dict(sorted(agent_types.items())),
-        "shards": [{"path": r["shard"], "count": r["count"], "bytes": r["bytes"], "sha256": r["sha256"],
-                    "index": record_name(r["index"])} for r in records],
+        "shards": [record_entry(r) for r in records],
     }
 
 

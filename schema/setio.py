@@ -71,6 +71,29 @@ def tar_bytes(members: list[tuple[str, bytes]]) -> tuple[bytes, list[list]]:
     return buffer.getvalue(), index
 
 
+def member_digests(members: list[tuple[str, bytes]]) -> list[str]:
+    """sha256 of each member's bytes, for the shard record's `member_sha256`: a reader that decodes only some
+    members of a shard (a DataLoader worker, a Range request) checks just those, not the whole shard."""
+    return [hashlib.sha256(data).hexdigest() for _, data in members]
+
+
+def write_record(path: Path, record: dict) -> dict:
+    """Write a per-shard record; returns it with `record_sha256` (its bytes' digest, for the manifest's
+    `index_sha256`; not stored in the record itself, which cannot hold its own digest)."""
+    data = json.dumps(record, indent=1).encode()
+    atomic_write(path, data)
+    return {**record, "record_sha256": hashlib.sha256(data).hexdigest()}
+
+
+def record_entry(record: dict) -> dict:
+    """A manifest `shards` entry for a written record."""
+    entry = {"path": record["shard"], "count": record["count"], "bytes": record["bytes"], "sha256": record["sha256"],
+             "index": record_name(record["index"])}
+    if record.get("record_sha256"):
+        entry["index_sha256"] = record["record_sha256"]
+    return entry
+
+
 def sha256_file(path: Path) -> str:
     digest = hashlib.sha256()
     with open(path, "rb") as f:
@@ -151,9 +174,8 @@ class SetWriter:
         atomic_write(self.folder / shard_name(index), data)
         record = {"shard": shard_name(index), "index": index, "found": len(members), "count": len(members),
                   "bytes": len(data), "sha256": hashlib.sha256(data).hexdigest(), "skipped": [],
-                  "members": members}
-        atomic_write(self.folder / record_name(index), json.dumps(record, indent=1).encode())
-        self.records.append(record)
+                  "members": members, "member_sha256": member_digests(self._pending)}
+        self.records.append(write_record(self.folder / record_name(index), record))
         self._pending = []
 
     def finish(self, manifest: dict) -> dict:
@@ -162,8 +184,7 @@ class SetWriter:
         written = sum(r["count"] for r in self.records)
         manifest = {**manifest, "complete": True, "shards_planned": len(self.records),
                     "counts": {"found": written, "written": written, "skipped": 0}, "skip_reasons": {},
-                    "shards": [{"path": r["shard"], "count": r["count"], "bytes": r["bytes"], "sha256": r["sha256"],
-                                "index": record_name(r["index"])} for r in self.records]}
+                    "shards": [record_entry(r) for r in self.records]}
         atomic_write(self.folder / SKIPPED_NAME, b"")
         atomic_write(self.folder / MANIFEST_NAME, json.dumps(manifest, indent=2).encode())
         return manifest

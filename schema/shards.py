@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import io
+import mmap
 import tarfile
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -25,20 +26,30 @@ class Sample:
     scenario: Scenario
 
 
-def read_shard_bytes(path: Path, entry: dict, verify: bool = True) -> bytes:
+def read_shard_bytes(path: Path, entry: dict, verify: bool = True, whole_sha256: bool = True,
+                     mapped: bool = False) -> bytes | mmap.mmap:
+    """A shard's bytes; `mapped`: a read-only memory map instead of a copy, so a reader that decodes some members
+    only touches their pages (each DataLoader worker reads its share of a shard, not all of it)."""
     try:
-        data = path.read_bytes()
+        if mapped and path.stat().st_size > 0:
+            with open(path, "rb") as f:
+                data = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
+        else:
+            data = path.read_bytes()
     except FileNotFoundError as exc:
         raise ShardError(f"{path}: listed in the manifest but missing") from exc
     if verify:
-        verify_shard_bytes(str(path), data, entry)
+        verify_shard_bytes(str(path), data, entry, whole_sha256)
     return data
 
 
-def verify_shard_bytes(where: str, data: bytes, entry: dict) -> None:
-    """Size and sha256 against the manifest entry; `where` names the file or URL in errors."""
+def verify_shard_bytes(where: str, data: bytes | mmap.mmap, entry: dict, whole_sha256: bool = True) -> None:
+    """Size, and sha256 unless the caller checks each member itself, against the manifest entry; `where` names
+    the file or URL in errors."""
     if len(data) != entry["bytes"]:
         raise ShardError(f"{where}: {len(data)} bytes, manifest says {entry['bytes']} (truncated or replaced?)")
+    if not whole_sha256:
+        return
     digest = hashlib.sha256(data).hexdigest()
     if digest != entry["sha256"]:
         raise ShardError(f"{where}: sha256 {digest} does not match the manifest's {entry['sha256']}")

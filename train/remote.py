@@ -7,6 +7,7 @@ missing file (HTTP 4xx) fails at once.
 
 from __future__ import annotations
 
+import hashlib
 import time
 import urllib.error
 import urllib.request
@@ -90,10 +91,14 @@ def fetch(url: str, *, offset: int | None = None, size: int | None = None, retri
     raise RemoteError(f"{url}: failed after {retries + 1} tries: {last}") from last
 
 
-def fetch_member(url: str, offset: int, size: int, **kwargs: float) -> bytes:
+def fetch_member(url: str, offset: int, size: int, sha256: str | None = None, **kwargs: float) -> bytes:
     """One scenario's bytes from a remote shard by an HTTP Range request, using the per-shard member index
-    (`members: [[name, data_offset, size]]` in `shard-NNNNNN.json`): random access without the whole shard."""
+    (`members: [[name, data_offset, size]]` in `shard-NNNNNN.json`): random access without the whole shard.
+    `sha256`: the member's digest from the record's `member_sha256`, checked when given."""
     data = fetch(url, offset=offset, size=size, **kwargs)  # type: ignore[arg-type]
     if len(data) != size:
         raise RemoteError(f"{url}: range {offset}+{size} returned {len(data)} bytes")
+    if sha256 is not None and hashlib.sha256(data).hexdigest() != sha256:
+        raise RemoteError(f"{url}: range {offset}+{size}: sha256 {hashlib.sha256(data).hexdigest()} does not match "
+                          f"the shard record's {sha256}")
     return data

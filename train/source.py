@@ -6,6 +6,7 @@ stream needs to plan an epoch. Shard bytes and member indexes are read later, on
 
 from __future__ import annotations
 
+import hashlib
 import io
 import json
 import tarfile
@@ -61,37 +62,72 @@ class ShardSet:
             return fetch(join_url(self.root, relative))
         return (Path(self.root) / relative).read_bytes()
 
-    def read_shard(self, shard: int, verify: bool = True) -> bytes:
-        """The whole shard, sha256-checked against the manifest when `verify`."""
+    def read_shard(self, shard: int, verify: bool = True, whole_sha256: bool = True) -> bytes:
+        """The whole shard, its size checked against the manifest when `verify` and also its sha256 when
+        `whole_sha256` (a reader that checks each member it decodes against `member_sha256` skips the latter)."""
         entry = self.manifest["shards"][shard]
         where = self.location(shard)
         if not is_url(self.root):
-            return read_shard_bytes(Path(where), entry, verify)
+            return read_shard_bytes(Path(where), entry, verify, whole_sha256, mapped=not whole_sha256)
         try:
             data = fetch(where)
         except RemoteError as exc:
             raise ShardError(f"{where}: {exc}") from exc
         if verify:
-            verify_shard_bytes(where, data, entry)
+            verify_shard_bytes(where, data, entry, whole_sha256)
         return data
 
     def members(self, shard: int, data: bytes) -> list[Member]:
         """The member index from the per-shard record (or, without one, from the tar), checked against the count."""
+        return self.member_index(shard, data, self.record(shard))[0]
+
+    def vouched_digests(self, shard: int, record: dict | None) -> bool:
+        """Whether `record` lists every member's sha256 and the manifest vouches for the record (`index_sha256`)."""
+        entry = self.manifest["shards"][shard]
+        listed = record.get("member_sha256") if isinstance(record, dict) else None
+        return bool(entry.get("index_sha256")) and isinstance(listed, list) and len(listed) == entry["count"]
+
+    def record(self, shard: int, verify: bool = True) -> dict | None:
+        """The per-shard record, checked against the manifest's `index_sha256` when it has one (a mismatch is an
+        error: the record is what per-member checks trust); None when there is no readable record."""
+        entry = self.manifest["shards"][shard]
+        if not entry.get("index"):
+            return None
+        try:
+            raw = self._read(entry["index"])
+        except (OSError, RemoteError):
+            return None
+        if verify and entry.get("index_sha256"):
+            digest = hashlib.sha256(raw).hexdigest()
+            if digest != entry["index_sha256"]:
+                where = join_url(self.root, entry["index"]) if is_url(self.root) else Path(self.root) / entry["index"]
+                raise ShardError(f"{where}: sha256 {digest} does not match the manifest's {entry['index_sha256']}")
+        try:
+            return json.loads(raw)
+        except ValueError:
+            return None
+
+    def member_index(self, shard: int, data: bytes, record: dict | None = None
+                     ) -> tuple[list[Member], list[str] | None]:
+        """(members, their sha256 or None): digests only from a record the manifest vouches for (`index_sha256`),
+        so a reader may check members instead of the whole shard. Falls back to the tar's own headers."""
         entry = self.manifest["shards"][shard]
         where = self.location(shard)
         members: list[Member] | None = None
-        if entry.get("index"):
+        digests: list[str] | None = None
+        if record is not None:
             try:
-                record = json.loads(self._read(entry["index"]))
                 members = [(n[: -len(MEMBER_SUFFIX)] if n.endswith(MEMBER_SUFFIX) else n, int(o), int(s))
                            for n, o, s in record["members"]]
-            except (OSError, ValueError, KeyError, TypeError):
+                if self.vouched_digests(shard, record) and len(members) == entry["count"]:
+                    digests = [str(d) for d in record["member_sha256"]]
+            except (ValueError, KeyError, TypeError):
                 members = None  # no usable record: fall back to the tar's own headers
         if members is None or any(o + s > len(data) for _, o, s in members):
-            members = tar_members(where, data)
+            members, digests = tar_members(where, data), None
         if len(members) != entry["count"]:
             raise ShardError(f"{where}: {len(members)} samples, manifest says {entry['count']}")
-        return members
+        return members, digests
 
 
 class ShardSource:

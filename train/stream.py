@@ -27,21 +27,25 @@ epoch at the SAMPLE level from the manifests' counts alone, before any shard is 
    iteration start at that position of the rank's list, so nothing repeats and nothing is skipped. With DataLoader
    workers the stream object in the trainer cannot see what the workers yielded: pass the number of samples
    taken, `state_dict(taken=n)`.
-6. Integrity. With `verify`, each shard's sha256 is checked when it is read; a bad shard or an undecodable sample
-   raises `ShardError` naming the shard (and the sample key). With `skip_corrupt` those samples are skipped and
+6. Integrity. With `verify`, each shard's size is checked when it is read, and its bytes by sha256: member by
+   member, when it is decoded, where the shard record lists `member_sha256` and the manifest vouches for that
+   record (`index_sha256`, schema 1.1; each worker then hashes only what it decodes), else the whole shard when
+   read. A bad shard, record or sample, or an undecodable sample, raises `ShardError` naming the shard (and the
+   sample key). With `skip_corrupt` those samples are skipped and
    counted in `stream.skipped` (per process: each DataLoader worker counts its own); then this rank yields fewer
    than `len(stream)` samples, and under DDP the trainer must tolerate uneven ends (e.g. `Join`).
 
 A worker reads only the shards its positions need and keeps the last few (enough for a shuffle window) in memory.
-7. Read-ahead. While the members of one shard are decoded, a background thread reads and sha256-checks the next
-   shard this worker will need (file reads and hashlib release the GIL): measured here the sha256 alone was a
-   third of the per-scenario cost. A sample is still only yielded from a shard whose check has passed.
+7. Read-ahead. While the members of one shard are decoded, a background thread reads (and, for shards without
+   member digests, sha256-checks) the next shard this worker will need; file reads and hashlib release the GIL.
+   A sample is only yielded once its bytes have passed their check.
 With `persistent_workers=True` DataLoader workers keep their copy of the stream: call `set_epoch` before workers
 start, i.e. do not combine persistent workers with epochs.
 """
 
 from __future__ import annotations
 
+import hashlib
 import math
 from collections import OrderedDict
 from collections.abc import Callable, Iterator
@@ -51,12 +55,13 @@ import numpy as np
 import torch
 from smartpretrain.schema.codec import DecodeError, decode
 from smartpretrain.schema.scenario import Scenario
-from smartpretrain.schema.shards import ShardError
+from smartpretrain.schema.shards import ShardError, verify_shard_bytes
 from smartpretrain.schema.versioning import SchemaVersionError
 from torch.utils.data import IterableDataset, get_worker_info
 
 from .source import Member, ShardSet, ShardSource
 
+Loaded = tuple[bytes, list[Member], list[str] | None]  # a shard's bytes, members, member sha256s to check
 _PASS, _PIECES, _WINDOWS = 0, 1, 2  # tags that keep the random streams of the planning steps apart
 
 
@@ -229,7 +234,7 @@ class ShardStream(IterableDataset):
         worker, num_workers = (info.id, info.num_workers) if info is not None else (0, 1)
         shard_ids, member_ids = self.positions(worker, num_workers)
         keep = math.ceil((self.shuffle_buffer + num_workers * self.batch_size) / self._typical_count) + 2
-        cache: OrderedDict[int, tuple[bytes, list[Member]] | None] = OrderedDict()
+        cache: OrderedDict[int, Loaded | None] = OrderedDict()
         self._taken = 0
         read_ahead = _ReadAhead(self._load, shard_ids)
         try:
@@ -244,10 +249,14 @@ class ShardStream(IterableDataset):
                 if loaded is None:  # a corrupt shard, skipped
                     self.skipped += 1
                     continue
-                data, members = loaded
+                data, members, digests = loaded
                 key, offset, size = members[member]
+                blob = memoryview(data)[offset:offset + size]  # no 100 KB copy per sample
                 try:
-                    scenario = decode(memoryview(data)[offset:offset + size])  # no 100 KB copy per sample
+                    if digests is not None and hashlib.sha256(blob).hexdigest() != digests[member]:
+                        raise DecodeError(f"sha256 {hashlib.sha256(blob).hexdigest()} does not match the shard "
+                                          f"record's {digests[member]}")
+                    scenario = decode(blob)
                 except (DecodeError, SchemaVersionError) as exc:
                     set_index, shard = self._shard_of[shard_id]
                     error = ShardError(f"{self.sets[set_index].location(shard)}: sample {key}: {exc}")
@@ -260,12 +269,21 @@ class ShardStream(IterableDataset):
         finally:
             read_ahead.close()
 
-    def _load(self, shard_id: int) -> tuple[bytes, list[Member]] | None:
+    def _load(self, shard_id: int) -> Loaded | None:
+        """(bytes, members, member sha256s to check or None). With a record the manifest vouches for, each member
+        is checked when it is decoded instead of hashing the whole shard: a DataLoader worker decodes only its
+        share of a shard's members (measured: with 2 workers each hashing every whole shard, 2 workers gave only
+        1.15-1.4x one worker)."""
         set_index, shard = self._shard_of[shard_id]
         shard_set = self.sets[set_index]
         try:
-            data = shard_set.read_shard(shard, self.verify)
-            return data, shard_set.members(shard, data)
+            record = shard_set.record(shard, self.verify)
+            per_member = self.verify and shard_set.vouched_digests(shard, record)
+            data = shard_set.read_shard(shard, self.verify, whole_sha256=not per_member)
+            members, digests = shard_set.member_index(shard, data, record)
+            if per_member and digests is None:  # the record's offsets do not fit these bytes: check them whole
+                verify_shard_bytes(shard_set.location(shard), data, shard_set.manifest["shards"][shard])
+            return data, members, digests if self.verify else None
         except ShardError:
             if not self.skip_corrupt:
                 raise
@@ -279,7 +297,7 @@ class _ReadAhead:
     and starts reading the next shard of the first-use order. Errors surface in `load`, in the caller's thread.
     """
 
-    def __init__(self, load: Callable[[int], tuple[bytes, list[Member]] | None], shard_ids: np.ndarray) -> None:
+    def __init__(self, load: Callable[[int], Loaded | None], shard_ids: np.ndarray) -> None:
         _, first = np.unique(shard_ids, return_index=True)
         self._order = shard_ids[np.sort(first)].tolist()
         self._next = {shard: self._order[i + 1] for i, shard in enumerate(self._order[:-1])}
@@ -288,7 +306,7 @@ class _ReadAhead:
         self._pending: dict[int, Future] = {}
         self._requested: set[int] = set()  # each shard is read ahead at most once (a reload after eviction is not)
 
-    def load(self, shard_id: int) -> tuple[bytes, list[Member]] | None:
+    def load(self, shard_id: int) -> Loaded | None:
         future = self._pending.pop(shard_id, None)
         upcoming = self._next.get(shard_id)
         if upcoming is not None and upcoming not in self._requested:

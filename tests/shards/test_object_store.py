@@ -254,15 +254,28 @@ def test_replaced_shard_is_a_sha256_error_naming_the_object(tree, store):
     put_folder(store.client, tree.av2, prefix)
     data = bytearray((tree.av2 / "shard-000001.tar").read_bytes())
     record = json.loads((tree.av2 / "shard-000001.json").read_text())
-    _, offset, size = record["members"][0]
-    data[offset + size // 2] ^= 0xFF  # same size, other bytes: only the sha256 can tell
+    name, offset, size = record["members"][0]
+    data[offset + size // 2] ^= 0xFF  # same size, other bytes: only a sha256 can tell
     store.client.put_object(Bucket=BUCKET, Key=prefix + "shard-000001.tar", Body=bytes(data))
     where = re.escape(f"s3://{BUCKET}/{prefix}shard-000001.tar")
-    with pytest.raises(ShardError, match=rf"{where}: sha256 [0-9a-f]{{64}} does not match the manifest's"):
+    key = re.escape(name.removesuffix(".scenario.msgpack"))
+    # The record lists each member's sha256 (schema 1.1): the damaged member is named, the rest of the shard is read.
+    with pytest.raises(ShardError, match=rf"{where}: sample {key}: sha256 [0-9a-f]{{64}} does not match the shard"):
         list(ShardStream([f"s3://{BUCKET}/{prefix}manifest.json"]))
     tolerant = ShardStream([f"s3://{BUCKET}/{prefix}manifest.json"], skip_corrupt=True)
-    count = json.loads((tree.av2 / "manifest.json").read_text())["shards"][1]["count"]
-    assert len(list(tolerant)) == 6 - count and tolerant.skipped == count  # that shard's samples, counted
+    assert len(list(tolerant)) == 5 and tolerant.skipped == 1
+
+
+def test_replaced_shard_record_is_a_sha256_error_naming_it(tree, store):  # noqa: ANN001 - fixtures
+    """The record is what the per-member digests come from, so the manifest's index_sha256 guards it."""
+    prefix = "bad/record/"
+    put_folder(store.client, tree.av2, prefix)
+    record = json.loads((tree.av2 / "shard-000001.json").read_text())
+    record["member_sha256"][0] = "0" * 64  # a forged digest would otherwise be trusted
+    store.client.put_object(Bucket=BUCKET, Key=prefix + "shard-000001.json", Body=json.dumps(record).encode())
+    where = re.escape(f"s3://{BUCKET}/{prefix}shard-000001.json")
+    with pytest.raises(ShardError, match=rf"{where}: sha256 [0-9a-f]{{64}} does not match the manifest's"):
+        list(ShardStream([f"s3://{BUCKET}/{prefix}manifest.json"]))
 
 
 def test_manifest_published_after_a_reader_looked_is_seen(tree, store):  # noqa: ANN001 - fixtures

@@ -21,7 +21,7 @@ from smartpretrain.convert.writer import convert_split
 from smartpretrain.schema.codec import decode, encode
 from smartpretrain.schema.manifest import ManifestError
 from smartpretrain.schema.shards import ShardError, iter_scenarios
-from smartpretrain.train.remote import fetch_member
+from smartpretrain.train.remote import RemoteError, fetch_member
 from smartpretrain.train.stream import ShardStream
 from torch.utils.data import DataLoader
 
@@ -193,6 +193,34 @@ def test_read_ahead_reads_each_shard_once_in_another_thread_and_fails_in_order(t
     assert len(seen) == sum(UNEVEN[i] for i in order[:3])
 
 
+def test_converter_shards_are_checked_member_by_member(tmp_path: Path) -> None:
+    """Converter output lists each member's sha256 in its record (vouched for by the manifest's index_sha256):
+    a flipped byte costs that one sample, named with its shard and key; the other members still stream."""
+    write_sample(tmp_path / "raw" / "train", 6, seed=5, progress=False)
+    items = discover(tmp_path / "raw" / "train")["train"]
+    folder = tmp_path / "shards"
+    convert_split(items, folder, "train", ConvertConfig("argoverse2", shard_size=3), progress=False)
+    manifest = json.loads((folder / "manifest.json").read_text())
+    for entry in manifest["shards"]:
+        record_bytes = (folder / entry["index"]).read_bytes()
+        assert entry["index_sha256"] == hashlib.sha256(record_bytes).hexdigest()
+        record = json.loads(record_bytes)
+        data = (folder / entry["path"]).read_bytes()
+        assert record["member_sha256"] == [hashlib.sha256(data[o:o + n]).hexdigest() for _, o, n in record["members"]]
+    everything = sorted(ids(ShardStream([str(folder)])))
+    name, offset, size = json.loads((folder / "shard-000001.json").read_text())["members"][1]
+    shard = folder / "shard-000001.tar"
+    data = bytearray(shard.read_bytes())
+    data[offset + size // 3] ^= 0x01
+    shard.write_bytes(bytes(data))
+    key = name.removesuffix(".scenario.msgpack")
+    with pytest.raises(ShardError, match=rf"shard-000001.tar: sample {key}: sha256 [0-9a-f]{{64}} does not match"):
+        ids(ShardStream([str(folder)]))
+    tolerant = ShardStream([str(folder)], skip_corrupt=True)
+    got = ids(tolerant)
+    assert tolerant.skipped == 1 and len(got) == len(everything) - 1 and set(got) < set(everything)
+
+
 def test_undecodable_sample_names_shard_and_key(tmp_path: Path, base: list) -> None:
     folder = write_set(tmp_path / "s", base, [4, 4], "a", garbage=frozenset({5}))
     with pytest.raises(ShardError, match=r"shard-000001.tar: sample argoverse2/train/a-5"):
@@ -262,6 +290,11 @@ def test_http_stream_equals_disk_and_range_fetch(http_root: tuple[Path, str], ba
     assert scenario.scenario_id == name.split("/")[-1].split(".")[0] == "a-17"
     on_disk = next(s for s in ShardStream([str(folder)]) if s.scenario_id == "a-17")
     assert (scenario.position == on_disk.position).all() and scenario.track_id == on_disk.track_id
+    # With the member's digest (a record's member_sha256) the Range-read bytes are checked.
+    data = (folder / "shard-000003.tar").read_bytes()[offset:offset + size]
+    assert fetch_member(url + "av2/train/shard-000003.tar", offset, size, hashlib.sha256(data).hexdigest()) == data
+    with pytest.raises(RemoteError, match=r"shard-000003.tar: range .*sha256 [0-9a-f]{64} does not match"):
+        fetch_member(url + "av2/train/shard-000003.tar", offset, size, "0" * 64)
     with pytest.raises(ManifestError):
         ShardStream([url + "missing/manifest.json"])
 
