@@ -17,7 +17,7 @@ from tqdm import tqdm
 from .codec import DecodeError, decode
 from .manifest import ManifestError, find_manifests, load_manifest
 from .scenario import ARRAY_FIELDS, Scenario
-from .shards import ShardError, iter_scenarios, iter_shard, read_shard_bytes
+from .shards import ShardError, iter_scenarios, iter_shard, read_shard_bytes, record_failures
 from .validate import ValidationError, validate
 from .versioning import SchemaVersionError
 
@@ -108,7 +108,8 @@ def dump(
 def validate_cmd(
     path: Path = typer.Argument(Path("shards"), help="A manifest, shard-set folder, or a folder above them."),
 ) -> None:
-    """Check every shard's size and sha256 against its manifest, decode and validate() every sample."""
+    """Check every shard's size and sha256 against its manifest (and its record's sha256 and member sha256s),
+    decode and validate() every sample."""
     try:
         manifests = find_manifests(path)
     except ManifestError as exc:
@@ -129,7 +130,9 @@ def validate_cmd(
             shard = root / entry["path"]
             try:
                 count = 0
-                for key, blob in iter_shard(shard, read_shard_bytes(shard, entry)):
+                data = read_shard_bytes(shard, entry)
+                failures.extend(record_failures(root, entry, data))
+                for key, blob in iter_shard(shard, data):
                     count += 1
                     try:
                         sc = decode(blob)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import io
+import json
 import mmap
 import tarfile
 from collections.abc import Iterator
@@ -53,6 +54,33 @@ def verify_shard_bytes(where: str, data: bytes | mmap.mmap, entry: dict, whole_s
     digest = hashlib.sha256(data).hexdigest()
     if digest != entry["sha256"]:
         raise ShardError(f"{where}: sha256 {digest} does not match the manifest's {entry['sha256']}")
+
+
+def record_failures(root: Path, entry: dict, data: bytes) -> list[str]:
+    """What is wrong with a shard's record (schema 1.1 keys): its bytes vs the manifest's `index_sha256`, each
+    member's bytes vs `member_sha256`. Empty for a sound record and for records that predate those keys."""
+    if not entry.get("index"):
+        return []
+    path = root / entry["index"]
+    try:
+        raw = path.read_bytes()
+    except OSError as exc:
+        return [f"{path}: unreadable shard record ({exc})"]
+    if entry.get("index_sha256") and hashlib.sha256(raw).hexdigest() != entry["index_sha256"]:
+        return [f"{path}: sha256 {hashlib.sha256(raw).hexdigest()} does not match the manifest's "
+                f"{entry['index_sha256']}"]
+    try:
+        record = json.loads(raw)
+        members, digests = record["members"], record.get("member_sha256")
+    except (ValueError, KeyError, TypeError) as exc:
+        return [f"{path}: not a shard record ({exc})"]
+    if digests is None:
+        return []
+    if len(digests) != len(members):
+        return [f"{path}: {len(digests)} member_sha256 for {len(members)} members"]
+    return [f"{root / entry['path']}: {name}: sha256 does not match the shard record's member_sha256"
+            for (name, offset, size), digest in zip(members, digests)
+            if hashlib.sha256(data[int(offset):int(offset) + int(size)]).hexdigest() != digest]
 
 
 def iter_shard(path: Path, data: bytes) -> Iterator[tuple[str, bytes]]:

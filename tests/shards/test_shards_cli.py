@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 import shutil
 from pathlib import Path
@@ -117,6 +118,24 @@ def test_validate_catches_one_flipped_byte(copy_of_set, sp_shards):
     assert str(shard) in failures[0] and "sha256" in failures[0]
     assert "shard-000000.tar" not in result.stderr
     assert "1 failure(s)" in result.stdout
+
+
+def test_validate_checks_the_shard_record_and_its_member_digests(copy_of_set, sp_shards):
+    record_path = copy_of_set / "shard-000001.json"
+    record = json.loads(record_path.read_text())
+    record["member_sha256"][0] = "0" * 64
+    record_path.write_text(json.dumps(record))
+    result = sp_shards("validate", copy_of_set)
+    assert result.exit_code == 1 and f"{record_path}: sha256" in result.stderr and "manifest's" in result.stderr
+    # The record vouched for again (a writer bug, not damage): the member whose digest is wrong is named.
+    manifest_path = copy_of_set / "manifest.json"
+    manifest = json.loads(manifest_path.read_text())
+    manifest["shards"][1]["index_sha256"] = hashlib.sha256(record_path.read_bytes()).hexdigest()
+    manifest_path.write_text(json.dumps(manifest))
+    result = sp_shards("validate", copy_of_set)
+    failures = [line for line in result.stderr.splitlines() if line.startswith("FAIL ")]
+    assert result.exit_code == 1 and len(failures) == 1, result.stderr
+    assert record["members"][0][0] in failures[0] and "member_sha256" in failures[0]
 
 
 def test_validate_refuses_another_major_schema_version(copy_of_set, sp_shards):
