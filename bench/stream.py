@@ -108,24 +108,25 @@ def main() -> None:
     parser.add_argument("--shard-size", type=int, default=50)
     parser.add_argument("--history", type=int, default=50)
     parser.add_argument("--batch-size", type=int, default=16)
-    parser.add_argument("--compare-codec", default="blosc2-zstd", help="also time decoding with this codec ('' = no)")
+    parser.add_argument("--codec", default=DEFAULT_CODEC, help="codec of the shards the pairs are drawn from")
+    parser.add_argument("--compare-codec", default="blosc2-lz4", help="also time decoding with this codec ('' = no)")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
-        folder = make_shards(Path(tmp), args.scenarios, args.distinct, args.shard_size)
+        folder = make_shards(Path(tmp), args.scenarios, args.distinct, args.shard_size, args.codec)
         mb = sum(p.stat().st_size for p in folder.glob("*.tar")) / 2**20
         print(f"{args.scenarios} scenarios, {mb:.1f} MiB in {args.scenarios // args.shard_size} shards")
         raw, _ = rate(lambda: raw_read(folder))
         print(f"raw tarfile member read      {raw:9.0f} members/s (the limit)")
         stream = ShardStream([str(folder)], batch_size=args.batch_size)
         decoded, _ = rate(lambda: sum(1 for _ in stream))
-        print(f"ShardStream decode           {decoded:9.0f} scenarios/s  ({decoded / raw:.2f}x raw; {DEFAULT_CODEC})")
-        if args.compare_codec and args.compare_codec != DEFAULT_CODEC:
+        print(f"ShardStream decode           {decoded:9.0f} scenarios/s  ({decoded / raw:.2f}x raw; {args.codec})")
+        if args.compare_codec and args.compare_codec != args.codec:
             other = make_shards(Path(tmp), args.scenarios, args.distinct, args.shard_size, args.compare_codec, "other")
             other_raw, _ = rate(lambda: raw_read(other))
             other_stream = ShardStream([str(other)], batch_size=args.batch_size)
             other_rate, _ = rate(lambda: sum(1 for _ in other_stream))
             print(f"  same, {args.compare_codec:<20} {other_rate:9.0f} scenarios/s  ({other_rate / other_raw:.2f}x "
-                  f"its raw read of {other_raw:.0f}/s; {DEFAULT_CODEC} decodes {decoded / other_rate:.2f}x faster)")
+                  f"its raw read of {other_raw:.0f}/s; {other_rate / decoded:.2f}x the rate of {args.codec})")
         one = None
         for workers in (0, 1, 2):
             # Collate in the workers, as a trainer does; BatchLoader hands batches over as pickled numpy arrays.

@@ -17,11 +17,13 @@ from .scenario import ARRAY_FIELDS, META_FIELDS, SCHEMA_VERSION, Scenario
 from .versioning import check_compatible
 
 FORMAT_NAME = "smartpretrain.scenario"
-DEFAULT_CODEC = "blosc2-lz4"
-CODECS = ("blosc2-lz4", "blosc2-zstd", "zstd", "none")
-# blosc2-lz4 (schema 1.1) replaced blosc2-zstd as the default: measured on generated AV2 scenarios (bench/codec.py),
-# decoding is ~1.9x and encoding ~2x faster for ~11% more bytes; zstd's per-call context set-up (~15 us) was most
-# of the cost of decoding the small per-agent arrays. Level 5: smaller and no slower than level 1 here.
+DEFAULT_CODEC = "blosc2-zstd"
+CODECS = ("blosc2-zstd", "blosc2-lz4", "zstd", "none")
+# blosc2-lz4 (schema 1.1): measured on AV2 scenarios (bench/codec.py), decoding ~2.1x and encoding ~1.6-1.9x
+# faster than blosc2-zstd for 8-11% more bytes (zstd's per-call context set-up, ~15 us, was most of the cost of
+# decoding the small per-agent arrays). Not the default: with it AV2 `--tracks all` shards grow from 0.49x to
+# 0.55x of the raw files (the size target is 0.5x), and shards are what other teams store and serve; a training
+# cache that is decoded every epoch can choose it. Level 5: smaller and no slower than level 1 here.
 _BLOSC2_CLEVEL = {"blosc2-lz4": 5, "blosc2-zstd": 1}
 # Arrays smaller than this are stored uncompressed (their entry says "codec": "none"): measured, a blosc2 call
 # costs ~8 us whatever the size, which for the ~20 tiny per-agent and per-polyline arrays was half of decoding.

@@ -107,10 +107,10 @@ def test_blosc2_codec_names_the_compressor_really_used(codec, inner):
     assert _blosc2_inner_codecs(encode(s, codec)) == {inner}
 
 
-def test_default_codec_is_lz4_and_older_zstd_records_still_read():
-    assert DEFAULT_CODEC == "blosc2-lz4"
+def test_default_codec_is_zstd_and_version_1_0_records_still_read():
+    assert DEFAULT_CODEC == "blosc2-zstd"  # the smallest: what other teams store and serve
     s = make_scenario()
-    envelope = msgpack.unpackb(encode(s, "blosc2-zstd"))
+    envelope = msgpack.unpackb(encode(s))
     envelope["schema_version"] = "1.0.0"  # what the previous version wrote
     out = decode(msgpack.packb(envelope, use_bin_type=True))
     assert out.schema_version == "1.0.0"
