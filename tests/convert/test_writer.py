@@ -16,6 +16,7 @@ import pytest
 from conftest import copy_id, sha256
 from smartpretrain.convert.config import ConvertConfig
 from smartpretrain.schema import decode
+from smartpretrain.schema.shards import iter_scenarios
 
 NUM_SCENARIOS = 12
 SHARD_SIZE = 2
@@ -198,3 +199,19 @@ def test_webdataset_reads_a_shard(reference):
     for sample, (name, offset, size) in zip(samples, record["members"]):
         assert name == sample["__key__"] + ".scenario.msgpack"
         assert data[offset:offset + size] == sample["scenario.msgpack"]
+
+
+def test_codec_option_writes_that_codec_and_the_same_scenarios(src, reference, sp_convert, tmp_path):
+    result, lz4_dir = convert(sp_convert, src, tmp_path / "lz4", "--codec", "blosc2-lz4")
+    assert result.exit_code == 0, result.output
+    manifest = json.loads((lz4_dir / "manifest.json").read_text())
+    assert manifest["codec"] == manifest["converter"]["codec"] == "blosc2-lz4"
+    ours = {s.scenario.scenario_id: s.scenario for s in iter_scenarios(lz4_dir)}
+    default = {s.scenario.scenario_id: s.scenario for s in iter_scenarios(reference)}
+    assert sorted(ours) == sorted(default)
+    for scenario_id, scenario in default.items():
+        assert scenario.meta() | {"converter": None} == ours[scenario_id].meta() | {"converter": None}
+        for name in ("position", "valid", "map_points", "edge_index"):
+            assert (getattr(scenario, name) == getattr(ours[scenario_id], name)).all(), name
+    bad = sp_convert("argoverse2", src, "--out", tmp_path / "bad", "--codec", "brotli")
+    assert bad.exit_code != 0 and "--codec must be one of blosc2-zstd, blosc2-lz4, zstd, none" in bad.output
