@@ -14,7 +14,7 @@ import numpy as np
 import typer
 from tqdm import tqdm
 
-from .codec import DecodeError, decode
+from .codec import CODECS, DecodeError, decode
 from .manifest import ManifestError, find_manifests, load_manifest
 from .scenario import ARRAY_FIELDS, Scenario
 from .shards import ShardError, iter_scenarios, iter_shard, read_shard_bytes, record_failures
@@ -278,15 +278,19 @@ def filter_cmd(
     max_agents: int = typer.Option(None, help="Keep scenarios with at most this many stored agents."),
     split_name: str = typer.Option(None, "--split", help="Name of the output split (default: the source's)."),
     shard_size: int = typer.Option(None, help="Scenarios per output shard (default: the source's)."),
+    codec: str = typer.Option(None, help=f"Re-encode the samples with this codec ({', '.join(CODECS)}; default: "
+                                         "keep the source's bytes), e.g. blosc2-lz4 for a training cache."),
 ) -> None:
-    """Write a new shard set (same format, valid for `validate`) with the scenarios that match every criterion."""
+    """Write a new shard set (same format, valid for `validate`) with the scenarios that match every criterion
+    (no criterion: all of them, e.g. to re-encode a set with --codec)."""
     from .select import Criteria, SelectError, filter_sets, read_ids
 
     try:
         criteria = Criteria(ids=_ids(scenario_id, ids_file), cities=frozenset(city or ()), min_agents=min_agents,
                             max_agents=max_agents,
                             exclude_ids=read_ids(exclude_file) if exclude_file else frozenset())
-        _report_written(filter_sets(list(paths), out, criteria, shard_size=shard_size, split_name=split_name))
+        _report_written(filter_sets(list(paths), out, criteria, shard_size=shard_size, split_name=split_name,
+                                    codec=codec))
     except (SelectError, *INPUT_ERRORS) as exc:
         raise _fail(str(exc)) from exc
 
@@ -300,6 +304,7 @@ def split_cmd(
     rest: str = typer.Option(None, help="Split name for the scenarios in no list (default: drop them)."),
     by_city: bool = typer.Option(False, "--by-city", help="One split '<split>-<city>' per city instead."),
     shard_size: int = typer.Option(None, help="Scenarios per output shard (default: the source's)."),
+    codec: str = typer.Option(None, help="Re-encode the samples with this codec (default: keep the source's)."),
 ) -> None:
     """Partition shard sets into new named splits, by id lists or by city; samples get the new split name."""
     from .select import SelectError, read_ids, split_sets
@@ -311,7 +316,8 @@ def split_cmd(
             if not sep or not name or not file:
                 raise SelectError(f"--into must look like NAME=IDS_FILE, got {spec!r}")
             lists[name] = read_ids(Path(file))
-        _report_written(split_sets(list(paths), out, lists, rest=rest, by_city=by_city, shard_size=shard_size))
+        _report_written(split_sets(list(paths), out, lists, rest=rest, by_city=by_city, shard_size=shard_size,
+                                   codec=codec))
     except (SelectError, *INPUT_ERRORS) as exc:
         raise _fail(str(exc)) from exc
 

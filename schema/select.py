@@ -13,9 +13,9 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from .codec import decode, encode
+from .codec import CODECS, decode, encode
 from .manifest import MANIFEST_NAME, find_manifests, load_manifest
-from .scenario import Scenario
+from .scenario import SCHEMA_VERSION, Scenario
 from .setio import SetWriter, agent_type_counts, iter_raw, sample_key, track_block
 
 
@@ -69,13 +69,19 @@ class _Output:
 
 
 def _route(sources: list[Path], out_root: Path, choose: Callable[[Scenario, str], str | None],
-           shard_size: int | None, selection: dict) -> list[tuple[Path, dict]]:
-    """Send each scenario of each source set to the output split `choose` names (None: drop it)."""
+           shard_size: int | None, selection: dict, codec: str | None = None) -> list[tuple[Path, dict]]:
+    """Send each scenario of each source set to the output split `choose` names (None: drop it).
+
+    `codec`: re-encode every sample with it (e.g. a blosc2-lz4 training cache of blosc2-zstd shards); by default
+    the source's bytes are kept."""
+    if codec is not None and codec not in CODECS:
+        raise SelectError(f"--codec must be one of {', '.join(CODECS)}, got {codec!r}")
     written: list[tuple[Path, dict]] = []
     for manifest_path in sources:
         manifest = load_manifest(manifest_path)
         size = shard_size or int((manifest.get("converter") or {}).get("shard_size", 256))
         outputs: dict[str, _Output] = {}
+        out_codec = codec or manifest["codec"]
         for raw in iter_raw(manifest_path, manifest):
             sc = decode(raw.blob)
             target = choose(sc, manifest["split"])
@@ -90,14 +96,18 @@ def _route(sources: list[Path], out_root: Path, choose: Callable[[Scenario, str]
                 except FileExistsError as exc:
                     raise SelectError(str(exc)) from exc
             blob = raw.blob
-            if target != sc.split:
+            if out_codec != manifest["codec"]:  # a codec may be newer than the source's version: say ours
+                sc = sc.replace(split=target, schema_version=SCHEMA_VERSION)
+                blob = encode(sc, out_codec)
+            elif target != sc.split:
                 sc = sc.replace(split=target)
-                blob = encode(sc, manifest["codec"])
+                blob = encode(sc, out_codec)
             outputs[target].writer.add(sample_key(sc.dataset, target, sc.scenario_id), blob)
             outputs[target].scenarios.append(_light(sc))
         for target, output in outputs.items():
-            new = {"format": manifest["format"], "schema_version": manifest["schema_version"],
-                   "codec": manifest["codec"], "dataset": manifest["dataset"], "split": target,
+            version = manifest["schema_version"] if out_codec == manifest["codec"] else SCHEMA_VERSION
+            new = {"format": manifest["format"], "schema_version": version,
+                   "codec": out_codec, "dataset": manifest["dataset"], "split": target,
                    "converter": manifest.get("converter", {}),
                    "derived_from": {"manifest": str(manifest_path), "split": manifest["split"],
                                     "counts": manifest["counts"], "tracks": manifest.get("tracks"),
@@ -119,18 +129,19 @@ def _sources(paths: Iterable[Path]) -> list[Path]:
 
 
 def filter_sets(paths: list[Path], out_root: Path, criteria: Criteria, *, shard_size: int | None = None,
-                split_name: str | None = None) -> list[tuple[Path, dict]]:
+                split_name: str | None = None, codec: str | None = None) -> list[tuple[Path, dict]]:
     """One new set per source set with the scenarios that match (under OUT/<dataset>/<split or split_name>)."""
     low, high = criteria.min_agents, criteria.max_agents
     if low is not None and high is not None and low > high:
         raise SelectError(f"--min-agents {criteria.min_agents} > --max-agents {criteria.max_agents}")
     return _route(_sources(paths), Path(out_root),
                   lambda sc, split: (split_name or split) if criteria.matches(sc) else None,
-                  shard_size, {"mode": "filter", **criteria.as_dict()})
+                  shard_size, {"mode": "filter", **criteria.as_dict()}, codec)
 
 
 def split_sets(paths: list[Path], out_root: Path, into: dict[str, frozenset[str]], *, rest: str | None = None,
-               by_city: bool = False, shard_size: int | None = None) -> list[tuple[Path, dict]]:
+               by_city: bool = False, shard_size: int | None = None, codec: str | None = None
+               ) -> list[tuple[Path, dict]]:
     """Partition: each named id list becomes its own split, the others go to `rest` (or are dropped); with
     `by_city`, one split `<split>-<city>` per city instead."""
     if by_city == bool(into):
@@ -148,4 +159,4 @@ def split_sets(paths: list[Path], out_root: Path, into: dict[str, frozenset[str]
         return owners.get(sc.scenario_id, rest)
 
     selection = {"mode": "split", "by_city": by_city, "into": {k: len(v) for k, v in into.items()}, "rest": rest}
-    return _route(_sources(paths), Path(out_root), choose, shard_size, selection)
+    return _route(_sources(paths), Path(out_root), choose, shard_size, selection, codec)

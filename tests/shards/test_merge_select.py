@@ -6,6 +6,7 @@ import json
 import shutil
 from pathlib import Path
 
+import msgpack
 import numpy as np
 import pytest
 from smartpretrain.schema import ARRAY_FIELDS, SCHEMA_VERSION
@@ -146,6 +147,29 @@ def test_filter_by_ids_city_and_agent_count(tree, sp_shards, tmp_path):
         kept)
     result = sp_shards("filter", tree.av2, "--out", tmp_path / "ids", "--id", wanted[0])
     assert result.exit_code == 1 and "already holds a shard set" in result.stderr
+
+
+def test_filter_with_codec_reencodes_everything_and_stays_valid(tree, sp_shards, tmp_path):
+    source = tree.scenarios(tree.av2)
+    result = sp_shards("filter", tree.av2, "--out", tmp_path / "cache", "--codec", "blosc2-lz4")
+    assert result.exit_code == 0, result.output
+    out = tmp_path / "cache" / "argoverse2" / "train"
+    assert sp_shards("validate", out).exit_code == 0
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["codec"] == "blosc2-lz4" and manifest["schema_version"] == SCHEMA_VERSION
+    got = tree.scenarios(tmp_path / "cache")
+    assert [s.schema_version for s in got] == [SCHEMA_VERSION] * len(got)
+    for s in got:
+        s.schema_version = source[0].schema_version
+    assert_same_scenarios(got, source)
+    for entry in manifest["shards"]:
+        data = (out / entry["path"]).read_bytes()
+        for _, offset, size in json.loads((out / entry["index"]).read_text())["members"]:
+            record = msgpack.unpackb(data[offset:offset + size])
+            assert record["codec"] == "blosc2-lz4"
+            assert {a["data"][2] >> 5 for a in record["arrays"].values() if "codec" not in a} == {1}  # lz4 chunks
+    bad = sp_shards("filter", tree.av2, "--out", tmp_path / "bad", "--codec", "brotli")
+    assert bad.exit_code == 1 and "--codec must be one of" in bad.stderr
 
 
 def test_split_then_check_leakage(tree, sp_shards, tmp_path):
