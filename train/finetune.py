@@ -23,7 +23,7 @@ from torch.utils.data import IterableDataset
 from ..schema import Scenario
 from .backbones import Backbone, build
 from .export import load_encoder, read_encoder
-from .launch import launch, shutdown
+from .launch import finished, launch, shutdown
 from .loop import SkippingCollate, run_loop
 from .pairs import SkippedScenario
 from .run_config import RunConfig
@@ -152,6 +152,7 @@ def finetune(config: FinetuneConfig, *, resume: str | Path | None = None, stop_a
         if report is not None:
             summary["init"] = {"loaded": len(report.loaded), "missing": report.missing,
                                "unexpected": report.unexpected}
+        finished(layout)
         return summary
     finally:
         shutdown(layout)

@@ -75,6 +75,14 @@ def mean_over_ranks(values: dict[str, float], layout: Launch, *, summed: tuple[s
     return {n: v if n in summed else v / layout.world_size for n, v in zip(names, tensor.tolist())}
 
 
+def finished(layout: Launch) -> None:
+    """Wait until every rank is done: a rank that tears its process group down while a peer still talks to it
+    can abort the peer (seen with gloo: "terminate called without an active exception"). Only after a run that
+    ended normally: after an error a barrier could wait forever on a rank that died."""
+    if layout.distributed and dist.is_initialized():
+        dist.barrier()
+
+
 def shutdown(layout: Launch) -> None:
     if layout.distributed and dist.is_initialized():
         dist.destroy_process_group()

@@ -12,7 +12,7 @@ import torch
 from torch import nn
 
 from .backbones import Backbone, build
-from .launch import launch, shutdown
+from .launch import finished, launch, shutdown
 from .loop import SkippingCollate, run_loop
 from .pair_batch import PairBatch, collate_pair_batch
 from .pairs import WindowPairs
@@ -88,9 +88,11 @@ def pretrain(config: PretrainConfig, *, resume: str | Path | None = None, stop_a
                             yield_skips=True)
         collate = SkippingCollate(functools.partial(collate_pair_batch, backbone), _has_no_agents)
         stored = {**dataclasses.asdict(config), "history_steps": backbone.history_steps}
-        return run_loop(PretrainObjective(config.wrapper(backbone)), stream, pairs, collate, config.settings(),
-                        RunFolder(config.out), layout, config=stored, resume=resume,
-                        stop_after_steps=stop_after_steps, progress=progress,
-                        checkpoint_extra={"model_name": config.model, "history_steps": backbone.history_steps})
+        summary = run_loop(PretrainObjective(config.wrapper(backbone)), stream, pairs, collate, config.settings(),
+                           RunFolder(config.out), layout, config=stored, resume=resume,
+                           stop_after_steps=stop_after_steps, progress=progress,
+                           checkpoint_extra={"model_name": config.model, "history_steps": backbone.history_steps})
+        finished(layout)
+        return summary
     finally:
         shutdown(layout)

@@ -6,6 +6,7 @@ ablation switches, and a few optimizer steps on pairs cut from generated AV2 sce
 from __future__ import annotations
 
 import math
+import os
 from pathlib import Path
 
 import numpy as np
@@ -277,8 +278,13 @@ def _ddp_worker(rank: int, world: int, root: str, kwargs: dict) -> None:
         out["loss"].backward()
         torch.save({"out": {k: v.detach() for k, v in out.items()}, "grads": grads(model),
                     "buffers": {n: b.clone() for n, b in model.named_buffers()}}, f"{root}/rank{rank}.pt")
+        del ddp, out  # the reducer holds gloo work; drop it while the interpreter is fully alive
+        dist.barrier()  # both ranks done before either tears down gloo
     finally:
         dist.destroy_process_group()
+    # Results are on disk. Skip interpreter finalization: about 1 run in 30, gloo threads still holding Python
+    # objects aborted a rank there ("terminate called without an active exception"), after the work was done.
+    os._exit(0)
 
 
 @pytest.mark.parametrize("case", ["tcl+trl", "trl", "empty-rank"])
