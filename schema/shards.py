@@ -56,6 +56,14 @@ def verify_shard_bytes(where: str, data: bytes | mmap.mmap, entry: dict, whole_s
         raise ShardError(f"{where}: sha256 {digest} does not match the manifest's {entry['sha256']}")
 
 
+def verify_record_bytes(where: str | Path, raw: bytes, entry: dict) -> None:
+    """A shard record's bytes against the manifest entry's `index_sha256` (schema 1.1; nothing to check before)."""
+    if entry.get("index_sha256"):
+        digest = hashlib.sha256(raw).hexdigest()
+        if digest != entry["index_sha256"]:
+            raise ShardError(f"{where}: sha256 {digest} does not match the manifest's {entry['index_sha256']}")
+
+
 def record_failures(root: Path, entry: dict, data: bytes) -> list[str]:
     """What is wrong with a shard's record (schema 1.1 keys): its bytes vs the manifest's `index_sha256`, each
     member's bytes vs `member_sha256`. Empty for a sound record and for records that predate those keys."""
@@ -66,9 +74,10 @@ def record_failures(root: Path, entry: dict, data: bytes) -> list[str]:
         raw = path.read_bytes()
     except OSError as exc:
         return [f"{path}: unreadable shard record ({exc})"]
-    if entry.get("index_sha256") and hashlib.sha256(raw).hexdigest() != entry["index_sha256"]:
-        return [f"{path}: sha256 {hashlib.sha256(raw).hexdigest()} does not match the manifest's "
-                f"{entry['index_sha256']}"]
+    try:
+        verify_record_bytes(path, raw, entry)
+    except ShardError as exc:
+        return [str(exc)]
     try:
         record = json.loads(raw)
         members, digests = record["members"], record.get("member_sha256")

@@ -6,7 +6,6 @@ stream needs to plan an epoch. Shard bytes and member indexes are read later, on
 
 from __future__ import annotations
 
-import hashlib
 import io
 import json
 import tarfile
@@ -21,7 +20,7 @@ from smartpretrain.schema.manifest import (
     find_manifests,
     load_manifest,
 )
-from smartpretrain.schema.shards import ShardError, read_shard_bytes, verify_shard_bytes
+from smartpretrain.schema.shards import ShardError, read_shard_bytes, verify_record_bytes, verify_shard_bytes
 
 from .remote import FSSPEC_SCHEMES, RemoteError, _filesystem, fetch, is_url, join_url, parent_url
 
@@ -97,11 +96,9 @@ class ShardSet:
             raw = self._read(entry["index"])
         except (OSError, RemoteError):
             return None
-        if verify and entry.get("index_sha256"):
-            digest = hashlib.sha256(raw).hexdigest()
-            if digest != entry["index_sha256"]:
-                where = join_url(self.root, entry["index"]) if is_url(self.root) else Path(self.root) / entry["index"]
-                raise ShardError(f"{where}: sha256 {digest} does not match the manifest's {entry['index_sha256']}")
+        if verify:
+            where = join_url(self.root, entry["index"]) if is_url(self.root) else Path(self.root) / entry["index"]
+            verify_record_bytes(where, raw, entry)
         try:
             return json.loads(raw)
         except ValueError:
@@ -119,7 +116,7 @@ class ShardSet:
             try:
                 members = [(n[: -len(MEMBER_SUFFIX)] if n.endswith(MEMBER_SUFFIX) else n, int(o), int(s))
                            for n, o, s in record["members"]]
-                if self.vouched_digests(shard, record) and len(members) == entry["count"]:
+                if self.vouched_digests(shard, record):
                     digests = [str(d) for d in record["member_sha256"]]
             except (ValueError, KeyError, TypeError):
                 members = None  # no usable record: fall back to the tar's own headers
