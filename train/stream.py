@@ -34,11 +34,11 @@ epoch at the SAMPLE level from the manifests' counts alone, before any shard is 
    sample key). With `skip_corrupt` those samples are skipped and
    counted in `stream.skipped` (per process: each DataLoader worker counts its own); then this rank yields fewer
    than `len(stream)` samples, and under DDP the trainer must tolerate uneven ends (e.g. `Join`).
-
-A worker reads only the shards its positions need and keeps the last few (enough for a shuffle window) in memory.
 7. Read-ahead. While the members of one shard are decoded, a background thread reads (and, for shards without
    member digests, sha256-checks) the next shard this worker will need; file reads and hashlib release the GIL.
    A sample is only yielded once its bytes have passed their check.
+
+A worker reads only the shards its positions need and keeps the last few (enough for a shuffle window) in memory.
 With `persistent_workers=True` DataLoader workers keep their copy of the stream: call `set_epoch` before workers
 start, i.e. do not combine persistent workers with epochs.
 """
@@ -253,9 +253,10 @@ class ShardStream(IterableDataset):
                 key, offset, size = members[member]
                 blob = memoryview(data)[offset:offset + size]  # no 100 KB copy per sample
                 try:
-                    if digests is not None and hashlib.sha256(blob).hexdigest() != digests[member]:
-                        raise DecodeError(f"sha256 {hashlib.sha256(blob).hexdigest()} does not match the shard "
-                                          f"record's {digests[member]}")
+                    if digests is not None:
+                        digest = hashlib.sha256(blob).hexdigest()
+                        if digest != digests[member]:
+                            raise DecodeError(f"sha256 {digest} does not match the shard record's {digests[member]}")
                     scenario = decode(blob)
                 except (DecodeError, SchemaVersionError) as exc:
                     set_index, shard = self._shard_of[shard_id]
@@ -293,7 +294,7 @@ class ShardStream(IterableDataset):
 class _ReadAhead:
     """Loads shards in the order of their first use, one shard ahead, in a single background thread.
 
-    `load(shard)` returns that shard's (bytes, members) — from the thread when it was read ahead, else read now —
+    `load(shard)` returns that shard's `Loaded` (or None) — from the thread when it was read ahead, else read now —
     and starts reading the next shard of the first-use order. Errors surface in `load`, in the caller's thread.
     """
 
