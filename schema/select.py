@@ -96,11 +96,9 @@ def _route(sources: list[Path], out_root: Path, choose: Callable[[Scenario, str]
                 except FileExistsError as exc:
                     raise SelectError(str(exc)) from exc
             blob = raw.blob
-            if out_codec != manifest["codec"]:  # a codec may be newer than the source's version: say ours
-                sc = sc.replace(split=target, schema_version=SCHEMA_VERSION)
-                blob = encode(sc, out_codec)
-            elif target != sc.split:
-                sc = sc.replace(split=target)
+            recoded = out_codec != manifest["codec"]
+            if recoded or target != sc.split:  # a new codec may postdate the source's version: then say ours
+                sc = sc.replace(split=target, schema_version=SCHEMA_VERSION if recoded else sc.schema_version)
                 blob = encode(sc, out_codec)
             outputs[target].writer.add(sample_key(sc.dataset, target, sc.scenario_id), blob)
             outputs[target].scenarios.append(_light(sc))
