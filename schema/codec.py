@@ -20,8 +20,8 @@ FORMAT_NAME = "smartpretrain.scenario"
 DEFAULT_CODEC = "blosc2-zstd"
 CODECS = ("blosc2-zstd", "blosc2-lz4", "zstd", "none")
 # blosc2-lz4 (schema 1.1): measured on AV2 scenarios (bench/codec.py), decoding ~2.1x and encoding ~1.6-1.9x
-# faster than blosc2-zstd for 8-11% more bytes (zstd's per-call context set-up, ~15 us, was most of the cost of
-# decoding the small per-agent arrays). Not the default: with it AV2 `--tracks all` shards grow from 0.49x to
+# faster than blosc2-zstd for 8-11% more bytes (most of the gain is the map points: ~120 us to unpack with zstd,
+# ~22 us with lz4, for a 157 KB array). Not the default: with it AV2 `--tracks all` shards grow from 0.49x to
 # 0.55x of the raw files (the size target is 0.5x), and shards are what other teams store and serve; a training
 # cache that is decoded every epoch can choose it. Level 5: smaller and no slower than level 1 here.
 _BLOSC2_CLEVEL = {"blosc2-lz4": 5, "blosc2-zstd": 1}

@@ -98,7 +98,6 @@ def fetch_member(url: str, offset: int, size: int, sha256: str | None = None, **
     data = fetch(url, offset=offset, size=size, **kwargs)  # type: ignore[arg-type]
     if len(data) != size:
         raise RemoteError(f"{url}: range {offset}+{size} returned {len(data)} bytes")
-    if sha256 is not None and hashlib.sha256(data).hexdigest() != sha256:
-        raise RemoteError(f"{url}: range {offset}+{size}: sha256 {hashlib.sha256(data).hexdigest()} does not match "
-                          f"the shard record's {sha256}")
+    if sha256 is not None and (digest := hashlib.sha256(data).hexdigest()) != sha256:
+        raise RemoteError(f"{url}: range {offset}+{size}: sha256 {digest} does not match the shard record's {sha256}")
     return data
