@@ -454,9 +454,11 @@ def write_report(out: Path, results: list[dict[str, Any]], meta: dict[str, Any],
     meta = {**meta, "wall_s": time.time() - t0, "runs_done": len(results)}
     summary = summarise(results, [v.name for v in variants(sizes.main_tracks)], cv, cv_multi)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "results.json").write_text(json.dumps({"meta": meta, **summary, "runs": results}, indent=2))
+    # one report per backbone setting: runs of two models sharing OUT (and its data) do not overwrite each other
+    stem = "results" if meta["model"] == [DEFAULT_MODEL, DEFAULT_MODEL_OPTIONS] else f"results-{meta['model_key']}"
+    (out / f"{stem}.json").write_text(json.dumps({"meta": meta, **summary, "runs": results}, indent=2))
     text = markdown(summary, meta)
-    (out / "results.md").write_text(text)
+    (out / f"{stem}.md").write_text(text)
     return text
 
 
@@ -506,6 +508,7 @@ def main(argv: list[str] | None = None) -> int:
     plan = [(s, v) for s in args.seeds for v in head] + [(s, v) for s in args.seeds for v in rest]
     cv, cv_multi = constant_velocity(data["val"]), constant_velocity(data["val"], "multi-agent")
     meta: dict[str, Any] = {"mode": "quick" if args.quick else "default", "sizes": dataclasses.asdict(sizes),
+                            "model": [MODEL, MODEL_OPTIONS], "model_key": work.name.removeprefix("work-"),
                             "encoder_branch": branch,
                             "seeds": args.seeds, "machine": f"{torch.get_num_threads()} torch threads, CPU",
                             "random_encoder_spread": embedding_spread(None, probe, 0), "data_checks": data["checks"]}

@@ -208,6 +208,13 @@ def pretrain(
         help="Leave after N steps with a checkpoint (schedules unchanged; --resume goes on).")] = None,
     progress: Annotated[bool, typer.Option("--progress/--no-progress", help="tqdm progress bar.")] = True,
     tensorboard: TensorBoardOpt = None,
+    probe_every: Annotated[int, typer.Option(
+        help="Probe the online encoder (as `sp-train probe`) at step 0, every N steps and at the end, into "
+        "metrics.csv and TensorBoard (probe/...); 0 = off.")] = PRETRAIN["probe_every"],
+    probe_shards: Annotated[list[str] | None, typer.Option(
+        help="Held-out shards the probes read (repeatable; not the training shards).")] = None,
+    probe_scenarios: Annotated[int, typer.Option(
+        help="Held-out scenarios the probes read.")] = PRETRAIN["probe_scenarios"],
 ) -> None:
     """Pre-train a backbone on window pairs of the mixed shard sets with TCL + TRL (online and momentum branches),
     or, with --objective mae, with the model's own masked autoencoder on whole scenarios (Forecast-MAE).
@@ -252,7 +259,11 @@ def pretrain(
             shuffle_buffer=shuffle_buffer, skip_corrupt=skip_corrupt, checkpoint_every=checkpoint_every,
             log_every=log_every, device=device, precision=check_precision(precision), compile=compile,
             model_options=parse_model_options(model_option), objective=objective,
-            mae_agent_mask_ratio=mae_agent_mask_ratio, mae_lane_mask_ratio=mae_lane_mask_ratio)
+            mae_agent_mask_ratio=mae_agent_mask_ratio, mae_lane_mask_ratio=mae_lane_mask_ratio,
+            probe_every=probe_every, probe_shards=list(probe_shards) if probe_shards else None,
+            probe_scenarios=probe_scenarios)
+        if probe_every and not probe_shards:
+            raise typer.BadParameter("--probe-every needs --probe-shards", param_hint="--probe-shards")
     with clear_errors():
         if resume is None and config.objective == "mae":
             from .mae.model import check_backbone
@@ -430,6 +441,55 @@ def eval_command(
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(json.dumps(results, indent=2) + "\n")
     typer.echo(format_table(results))
+
+
+@app.command()
+def probe(
+    run: Annotated[Path | None, typer.Argument(
+        help="A pre-training run folder, one of its checkpoint files, or an encoder file from export-encoder; "
+        "omit it (and give --model) to probe a randomly initialised backbone, the baseline.")] = None,
+    shards: Shards = None,
+    model: Annotated[str | None, typer.Option(help="Backbone preset for the random baseline (no RUN).")] = None,
+    model_option: ModelOptions = None,
+    branch: Annotated[str, typer.Option(
+        help="Which encoder of a pre-training run: momentum, online or auto (as export-encoder).")] = "auto",
+    scenarios: Annotated[int, typer.Option(
+        help="Held-out scenarios read (the first ones of --shards, in stream order).")] = PRETRAIN["probe_scenarios"],
+    batch_size: Annotated[int, typer.Option(
+        help="Scenarios per retrieval batch: its windows t' are the candidates, so it sets chance.")]
+        = PRETRAIN["probe_batch_size"],
+    seed: Annotated[int, typer.Option(help="Seed of the random baseline's weights.")] = 0,
+    device: Annotated[str, typer.Option(help="cpu or cuda.")] = "cpu",
+    out: Annotated[Path | None, typer.Option(help="Also write the values as JSON here.")] = None,
+) -> None:
+    """Probe a frozen encoder on held-out shards, in seconds and without fine-tuning: cross-window retrieval
+    (top-1/top-5 beside chance), a ridge probe of the displacement at +1/+2/+3 s against constant velocity, and
+    embedding health (effective rank, mean pairwise cosine: collapse shows there)."""
+    from .probe.heldout import HeldOutSet
+    from .probe.probes import run_probes
+    from .probe.report import format_probes
+    from .probe.source import probe_backbone
+
+    if not shards:
+        raise typer.BadParameter("give at least one --shards (held-out shards)", param_hint="--shards")
+    if scenarios < 2:
+        raise typer.BadParameter("the probes need at least 2 scenarios", param_hint="--scenarios")
+    if run is None and model is None:
+        raise typer.BadParameter("give RUN (a run, checkpoint or encoder file) or --model for a random baseline",
+                                 param_hint="RUN")
+    with clear_errors():
+        try:
+            backbone, what = probe_backbone(run, model=model, model_options=parse_model_options(model_option),
+                                            branch=branch, seed=seed)
+        except ValueError as exc:
+            typer.echo(f"error: {exc}", err=True)
+            raise typer.Exit(1) from exc
+        heldout = HeldOutSet.load(list(shards), backbone.history_steps, limit=scenarios)
+        values = run_probes(backbone.to(device), heldout, device, batch_size)
+    if out is not None:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps({"what": what, **values}, indent=2) + "\n")
+    typer.echo(format_probes(values, what, heldout, batch_size))
 
 
 @app.command()

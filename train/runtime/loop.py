@@ -68,6 +68,7 @@ from ..data.stream import ShardStream, SkippedSample
 from .launch import Launch, all_true, gather_objects, mean_over_ranks
 from .metrics_sink import MetricsSink, run_sink
 from .objective import Objective
+from .observer import StepObserver
 from .optim import build_optimizer
 from .precision import Precision, enable_tf32, resolve_precision
 from .run_folder import RunFolder, RunFolderError, load_checkpoint
@@ -280,14 +281,16 @@ def _resume_point(resume: Any, say: Callable[[str], None]) -> Any:
 def run_loop(objective: Objective, stream: ShardStream, settings: LoopSettings, run: RunFolder, layout: Launch, *,
              config: dict[str, Any], resume: Any = None, stop_after_steps: int | None = None, progress: bool = True,
              checkpoint_extra: dict[str, Any] | None = None, tensorboard: bool | None = None,
-             sink: MetricsSink | None = None) -> dict[str, Any]:
+             sink: MetricsSink | None = None, observer: StepObserver | None = None) -> dict[str, Any]:
     """Train `objective.module` on `objective.items(stream)`; returns the run summary (also summary.json).
 
     `resume`: a run folder or checkpoint; a folder without any checkpoint starts again from step 0. Without
     `resume`, a folder whose run has checkpoints is refused; one whose run stopped before its first checkpoint is
     started again in place. `stop_after_steps`: leave after this many steps of this invocation with a checkpoint,
     schedules unchanged (time-boxed jobs; a resume continues). Scalars go through `sink` (default: the run
-    folder's metrics.csv, plus TensorBoard event files per `tensorboard`: metrics_sink.py).
+    folder's metrics.csv, plus TensorBoard event files per `tensorboard`: metrics_sink.py). `observer`: scalars
+    measured on the main process at step 0 of a fresh run, every `observer.every` steps and at the end, into the
+    same sink (the probes: runtime/observer.py).
     """
     def say(message: str) -> None:
         if layout.is_main:
@@ -356,6 +359,13 @@ def run_loop(objective: Objective, stream: ShardStream, settings: LoopSettings, 
     skips = _Skips(layout, bar)
     skips.restore(restored)
 
+    def observe() -> None:
+        if observer is not None and layout.is_main:
+            sink.scalars(step, observer.observe(step))
+
+    if step == 0:
+        observe()
+
     def checkpoint(consumed_in_epoch: int) -> None:
         own = {"stream": stream.state_dict(taken=consumed_in_epoch), "samples": samples}
         ranks = gather_objects(own, layout)
@@ -422,6 +432,8 @@ def run_loop(objective: Objective, stream: ShardStream, settings: LoopSettings, 
                                     "weight_decay": optimizer.param_groups[0]["weight_decay"], **extra,
                                     "scenarios_per_s": round(rate, 2), **skipped_now, **timing.row()})
                 timing = _Timing()
+            if observer is not None and observer.due(step, total_steps):
+                observe()
             stop_here = stop_after_steps is not None and done_here >= stop_after_steps
             if step % settings.checkpoint_every == 0 or step == total_steps or stop_here:
                 checkpoint(consumed)

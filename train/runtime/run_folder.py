@@ -135,19 +135,22 @@ class RunFolder:
 
     # -- metrics ------------------------------------------------------------------------------------------
     def log(self, row: dict[str, float | int | str]) -> None:
-        """Append one metrics row (the header is written with the first row). A row with other columns than the
-        file's (a run resumed by a version that logs more) rewrites the file with the union of both."""
+        """Append one metrics row (the header is written with the first row). A row with columns the file lacks
+        (the first probe row, a run resumed by a version that logs more) rewrites the file with the union of both;
+        a row with fewer (training rows between probe rows) leaves the other cells empty."""
         new = not self.metrics_path.exists() or self.metrics_path.stat().st_size == 0
+        fields = list(row)
         if not new:
             with self.metrics_path.open(newline="") as f:
                 header = next(csv.reader(f), [])
-            if header != list(row):
+            if not set(row) <= set(header):
                 rows = self.metrics()
                 fields = header + [k for k in row if k not in header]
                 self._rewrite_metrics([*rows, row], fields)
                 return
+            fields = header  # a row with fewer columns (a probe row, a training row after one): empty cells
         with self.metrics_path.open("a", newline="") as f:
-            writer = csv.DictWriter(f, fieldnames=list(row))
+            writer = csv.DictWriter(f, fieldnames=fields, restval="")
             if new:
                 writer.writeheader()
             writer.writerow(row)

@@ -14,6 +14,9 @@ from ..runtime.run_config import RunConfig
 from ..ssl.defaults import DEFAULT_BASE_MOMENTUM, DEFAULT_LAMBDA, DEFAULT_TAU
 from ..ssl.variant import DEFAULT_SSL_VARIANT
 
+DEFAULT_PROBE_SCENARIOS = 128  # held-out scenarios the probes read
+DEFAULT_PROBE_BATCH = 32  # scenarios per retrieval batch: its candidates, so its chance level
+
 if TYPE_CHECKING:
     from torch import nn
 
@@ -48,6 +51,12 @@ class PretrainConfig(RunConfig):
     mae_agent_mask_ratio: float = DEFAULT_AGENT_MASK_RATIO
     mae_lane_mask_ratio: float = DEFAULT_LANE_MASK_RATIO
     mae_loss_weights: tuple[float, float, float] = DEFAULT_LOSS_WEIGHTS
+    # Representation probes of the online encoder on a fixed held-out set (train/probe/): at step 0, every
+    # `probe_every` steps and at the end, into metrics.csv and TensorBoard; 0 = off.
+    probe_every: int = 0
+    probe_shards: list[str] | None = None
+    probe_scenarios: int = DEFAULT_PROBE_SCENARIOS
+    probe_batch_size: int = DEFAULT_PROBE_BATCH
 
     def backbone(self) -> Backbone:
         from ..backbones import build

@@ -49,8 +49,9 @@ def choose_branch(branch: str, steps: int, total_steps: int, base_momentum: floa
     return branch, weight
 
 
-def export_encoder(run: Path | str, out: Path | str, branch: str = "auto") -> Path:
-    """Write `out` from a run folder (its last checkpoint) or a checkpoint file of a pre-training run."""
+def encoder_payload(run: Path | str, branch: str = "auto") -> dict:
+    """What `export_encoder` writes, in memory: from a run folder (its last checkpoint) or a checkpoint file of a
+    pre-training run (the probes read it without a file)."""
     from .pretrain import PretrainConfig
 
     run = Path(run)
@@ -70,6 +71,12 @@ def export_encoder(run: Path | str, out: Path | str, branch: str = "auto") -> Pa
         "ema_init_weight": init_weight, "objective": config.objective,
         "run": str(RunFolder(run_dir).path), "state_dict": weights,
     }
+    return payload
+
+
+def export_encoder(run: Path | str, out: Path | str, branch: str = "auto") -> Path:
+    """Write `out` from a run folder (its last checkpoint) or a checkpoint file of a pre-training run."""
+    payload = encoder_payload(run, branch)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")

@@ -11,16 +11,20 @@ from __future__ import annotations
 
 import dataclasses
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
 
 from ..data.downstream import future_steps_of
 from ..data.stream import ShardStream
-from ..runtime.launch import finished, launch, shutdown
+from ..runtime.launch import Launch, finished, launch, shutdown
 from ..runtime.loop import run_loop
 from ..runtime.run_folder import RunFolder
 from .configs import PretrainConfig
+
+if TYPE_CHECKING:
+    from ..backbones import Backbone
+    from ..probe.observer import ProbeObserver
 
 
 def with_data_future(config: PretrainConfig) -> PretrainConfig:
@@ -35,6 +39,20 @@ def with_data_future(config: PretrainConfig) -> PretrainConfig:
         raise ValueError(f"{config.shards} have no future steps after the current step (a test split?): the MAE "
                          f"reconstructs futures; pre-train it on a split with them")
     return dataclasses.replace(config, model_options={**config.model_options, "future_steps": future})
+
+
+def probe_observer(config: PretrainConfig, backbone: Backbone, layout: Launch) -> ProbeObserver | None:
+    """The run's representation probes (`--probe-every`), on the main process only; None when off."""
+    if not config.probe_every or not layout.is_main:
+        return None
+    if not config.probe_shards:
+        raise ValueError("--probe-every needs --probe-shards (held-out shards, not the training ones)")
+    from ..probe.heldout import HeldOutSet
+    from ..probe.observer import ProbeObserver
+
+    heldout = HeldOutSet.load(config.probe_shards, backbone.history_steps, limit=config.probe_scenarios,
+                              skip_corrupt=config.skip_corrupt)
+    return ProbeObserver(backbone, heldout, config.probe_every, layout.device, config.probe_batch_size)
 
 
 def pretrain(config: PretrainConfig, *, resume: str | Path | None = None, stop_after_steps: int | None = None,
@@ -56,7 +74,7 @@ def pretrain(config: PretrainConfig, *, resume: str | Path | None = None, stop_a
         stored = {**dataclasses.asdict(config), "history_steps": backbone.history_steps}
         summary = run_loop(config.plug_in(model), stream, config.settings(), RunFolder(config.out), layout,
                            config=stored, resume=resume, stop_after_steps=stop_after_steps, progress=progress,
-                           tensorboard=tensorboard,
+                           tensorboard=tensorboard, observer=probe_observer(config, backbone, layout),
                            checkpoint_extra={"model_name": config.model, "history_steps": backbone.history_steps})
         finished(layout)
         return summary
