@@ -91,6 +91,7 @@ class Variant:
 
 VARIANTS = (Variant("scratch"), Variant("pt AV2 only", ("argoverse2",)), Variant("pt all three", ALL3),
             Variant("pt WOMD + AV1 (transfer)", ("waymo", "argoverse1")))
+TABLE_STEPS = (0, 25, 50, 100, 200)  # the probe table's rows (every probed step is in results.json and the PNG)
 PROBED = ("retrieval_top1", "retrieval_top5", "retrieval_chance_top1", "probe_ade", "cv_ade",
           "probe_cv_error_removed", "effective_rank", "mean_pairwise_cos")
 
@@ -206,21 +207,23 @@ def summarise(results: list[dict[str, Any]], budget: Budget, cv: dict[str, float
             steps = sorted({int(s) for r in runs for s in r["pretrain"]["probes"]})
             row["probes"] = {step: {k: spread([r["pretrain"]["probes"][str(step)][k] for r in runs])
                                     for k in PROBED} for step in steps}
-            row["finetune_by_step"] = {}
-            for step in sorted({int(s) for r in runs for s in r["finetune"]}):
-                gains = [r["finetune"][str(step)]["val"]["minFDE@6"] / scratch[r["seed"]]["val"]["minFDE@6"] - 1.0
-                         for r in runs if str(step) in r["finetune"] and r["seed"] in scratch]
-                row["finetune_by_step"][step] = spread(gains) if gains else (float("nan"), float("nan"))
+            for key, scored in (("finetune_by_step", "val"), ("finetune_by_step_multi", "val_multi_agent")):
+                row[key] = {}
+                for step in sorted({int(s) for r in runs for s in r["finetune"]}):
+                    gains = [r["finetune"][str(step)][scored]["minFDE@6"] / scratch[r["seed"]][scored]["minFDE@6"]
+                             - 1.0 for r in runs if str(step) in r["finetune"] and r["seed"] in scratch]
+                    row[key][step] = spread(gains) if gains else (float("nan"), float("nan"))
         rows[variant.name] = row
     return {"variants": rows, "constant_velocity": cv, "constant_velocity_multi_agent": cv_multi}
 
 
-def probe_gain_correlation(summary: dict[str, Any]) -> dict[str, float]:
+def probe_gain_correlation(summary: dict[str, Any], key: str = "finetune_by_step") -> dict[str, float]:
     """Across every (variant, pre-training step) with a fine-tune: Pearson r between each probe (seed means) and
-    the paired minFDE change; step 0 (random init, scratch's change 0) included."""
+    the paired minFDE change (`key`: on the focal tracks, or `finetune_by_step_multi` on the multi-agent set);
+    step 0 (random init, scratch's change 0) included."""
     points: list[tuple[dict[str, float], float]] = []
     for row in summary["variants"].values():
-        for step, gain in row.get("finetune_by_step", {}).items():
+        for step, gain in row.get(key, {}).items():
             if step in row["probes"]:
                 points.append(({k: v[0] for k, v in row["probes"][step].items()}, gain[0]))
     first = next((row for row in summary["variants"].values() if "probes" in row), None)
@@ -235,7 +238,7 @@ def probe_gain_correlation(summary: dict[str, Any]) -> dict[str, float]:
     return out
 
 
-def markdown(summary: dict[str, Any], correlation: dict[str, float], meta: dict[str, Any]) -> str:
+def markdown(summary: dict[str, Any], correlation: dict[str, dict[str, float]], meta: dict[str, Any]) -> str:
     cv, cv_multi = summary["constant_velocity"], summary["constant_velocity_multi_agent"]
     lines = [f"# Pre-training at a budget where the model has learned ({meta['budget']['model']}, generated data, "
              f"{meta['mode']} mode)", "", f"Budget: {json.dumps(meta['budget'])}; seeds {meta['seeds']}.", "",
@@ -252,18 +255,24 @@ def markdown(summary: dict[str, Any], correlation: dict[str, float], meta: dict[
     lines += ["", "Probes of the online encoder during pre-training (mean over seeds; held-out AV2 val scenarios) and "
               "the fine-tune minFDE change vs scratch from that step's encoder, where one was fine-tuned:", "",
               "| variant | step | retrieval top-1 (chance) | top-5 | linear probe ADE (CV) | CV error removed | "
-              "effective rank | mean cos | fine-tuned minFDE vs scratch |", "|---|---|---|---|---|---|---|---|---|"]
+              "effective rank | mean cos | fine-tuned minFDE vs scratch | multi-agent |",
+              "|---|---|---|---|---|---|---|---|---|---|"]
     for name, row in summary["variants"].items():
         for step, p in row.get("probes", {}).items():
-            gain = row["finetune_by_step"].get(step)
+            if step not in TABLE_STEPS and step not in row["finetune_by_step"]:
+                continue  # every probed step is in results.json and the PNG
+            gain, multi = row["finetune_by_step"].get(step), row["finetune_by_step_multi"].get(step)
             lines.append(f"| {name} | {step} | {p['retrieval_top1'][0]:.3f} ({p['retrieval_chance_top1'][0]:.4f}) | "
                          f"{p['retrieval_top5'][0]:.3f} | {p['probe_ade'][0]:.3f} ({p['cv_ade'][0]:.3f}) | "
                          f"{p['probe_cv_error_removed'][0] * 100:+.1f}% | {p['effective_rank'][0]:.1f} | "
-                         f"{p['mean_pairwise_cos'][0]:.3f} | {pct(gain) if gain else ''} |")
-    if correlation.get("points", 0) >= 3:
-        lines += ["", f"Pearson r between each probe and the fine-tune minFDE change over {correlation['points']:.0f} "
-                  "(variant, step) points, step 0 = scratch (negative r: a higher probe goes with a lower minFDE): "
-                  + ", ".join(f"{k} {v:+.2f}" for k, v in correlation.items() if k != "points") + "."]
+                         f"{p['mean_pairwise_cos'][0]:.3f} | {pct(gain) if gain else ''} | "
+                         f"{pct(multi) if multi else ''} |")
+    for label, values in correlation.items():
+        if values.get("points", 0) >= 3:
+            lines += ["", f"Pearson r between each probe and the fine-tune minFDE change ({label}) over "
+                      f"{values['points']:.0f} (variant, step) points, step 0 = scratch (negative r: a higher probe "
+                      "goes with a lower minFDE): "
+                      + ", ".join(f"{k} {v:+.2f}" for k, v in values.items() if k != "points") + "."]
     lines += ["", f"Wall time: {meta['wall_s']:.0f} s ({meta['machine']})."]
     return "\n".join(lines) + "\n"
 
@@ -276,26 +285,29 @@ def plot(summary: dict[str, Any], path: Path) -> None:
 
     panels = (("retrieval_top1", "cross-window retrieval top-1"),
               ("probe_cv_error_removed", "linear probe: CV error removed"),
-              ("effective_rank", "effective rank"), (None, "fine-tuned minFDE vs scratch"))
-    fig, axes = plt.subplots(1, 4, figsize=(17, 3.8))
+              ("effective_rank", "effective rank"),
+              ("finetune_by_step_multi", "fine-tuned minFDE vs scratch, multi-agent"),
+              ("finetune_by_step", "fine-tuned minFDE vs scratch, focal"))
+    percent = ("probe_cv_error_removed", "finetune_by_step_multi", "finetune_by_step")
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.8))
     for ax, (key, title) in zip(axes, panels):
         for name, row in summary["variants"].items():
             if "probes" not in row:
                 continue
-            if key is None:
-                steps = sorted(row["finetune_by_step"])
-                values = [row["finetune_by_step"][s] for s in steps]
-                steps, values = [0, *steps], [(0.0, 0.0), *values]
+            if key.startswith("finetune"):
+                steps = sorted(row[key])
+                values = [row[key][s] for s in steps]
+                steps, values = [0, *steps], [(0.0, 0.0), *values]  # step 0: scratch itself
             else:
                 steps = sorted(row["probes"])
                 values = [row["probes"][s][key] for s in steps]
-            mean = np.array([v[0] for v in values]) * (100 if key in (None, "probe_cv_error_removed") else 1)
-            std = np.nan_to_num(np.array([v[1] for v in values])) * (100 if key in (None, "probe_cv_error_removed")
-                                                                     else 1)
+            scale = 100 if key in percent else 1
+            mean = np.array([v[0] for v in values]) * scale
+            std = np.nan_to_num(np.array([v[1] for v in values])) * scale
             ax.errorbar(steps, mean, yerr=std, marker="o", capsize=3, label=name)
         ax.set_title(title, fontsize=10)
         ax.set_xlabel("pre-training steps")
-        if key in (None, "probe_cv_error_removed"):
+        if key in percent:
             ax.set_ylabel("%")
         ax.grid(alpha=0.3)
     if axes[0].get_legend_handles_labels()[0]:
@@ -337,7 +349,8 @@ def main(argv: list[str] | None = None) -> int:
               f" (constant velocity {cv['minFDE@6']:.3f}; {r['seconds']:.0f} s)", flush=True)
         cached = [json.loads(p.read_text()) for p in sorted(work.glob("*/seed*/result.json"))]
         summary = summarise([c for c in cached if c["seed"] in args.seeds], budget, cv, cv_multi)
-        correlation = probe_gain_correlation(summary)
+        correlation = {"focal tracks": probe_gain_correlation(summary),
+                       "multi-agent": probe_gain_correlation(summary, "finetune_by_step_multi")}
         meta["wall_s"] = time.time() - t0
         out.mkdir(parents=True, exist_ok=True)
         (out / "results.json").write_text(json.dumps({"meta": meta, "correlation": correlation, **summary,
