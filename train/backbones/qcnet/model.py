@@ -7,8 +7,9 @@ and the SSL decoder), loss.py (the official objective). __init__.py registers th
 What each contract method is here:
 - `encode` = the agent encoder's state at the current step [N, D]: what fine-tuning transfers
   (`encoder_state_dict`: map encoder + agent encoder).
-- `ssl_embedding`, chosen by `ssl_embedding`: "decoder" (default, the released SmartPretrain's) = the SSL
-  decoder's query after each of the R recurrent steps, concatenated [N, R·D]; "agent" = `encode`. With "decoder",
+- `ssl_embedding`, chosen by `ssl_embedding`: "agent" (default: bench/pretrain_effect.py favours it, README
+  figures) = `encode`; "decoder" (the released SmartPretrain's) = the SSL decoder's query after each of the R
+  recurrent steps, concatenated [N, R·D]. With "decoder",
   `ssl_state_dict` is encoder + SSL decoder. The SSL decoder is trained by SmartPretrain only: its parameters are
   created frozen (requires_grad False) so that fine-tuning, which never runs it, neither updates it nor leaves DDP
   unused parameters; the SSL wrapper unfreezes exactly what `ssl_state_dict` names.
@@ -93,7 +94,7 @@ class QCNet(Backbone):
         pl2m_radius: float = 150.0,
         a2m_radius: float = 150.0,
         max_boundary_offset_m: float = 5.0,
-        ssl_embedding: str = "decoder",
+        ssl_embedding: str = "agent",
         periodic_angles: bool = True,
     ) -> None:
         super().__init__(history_steps=history_steps, future_steps=future_steps, num_modes=num_modes,

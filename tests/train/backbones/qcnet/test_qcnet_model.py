@@ -85,7 +85,7 @@ def tensors_of(batch: QCNetBatch) -> dict[str, torch.Tensor]:
 # --- size ------------------------------------------------------------------------------------------------------
 
 def test_parameter_count_matches_official() -> None:
-    net = build("qcnet")
+    net = build("qcnet", ssl_embedding="decoder")
     count = net.supervised_parameter_count()
     print(f"qcnet: {count:,} parameters (official {OFFICIAL_PARAMETERS:,}); SSL decoder "
           f"{sum(p.numel() for p in net.ssl_decoder.parameters()):,}")
@@ -137,7 +137,7 @@ def test_loss_is_zero_without_labels(scenes: dict[str, Scenario]) -> None:
 
 def test_encode_and_ssl_embedding_are_pure(scenes: dict[str, Scenario]) -> None:
     torch.manual_seed(0)
-    net = build("qcnet32").eval()
+    net = build("qcnet32", ssl_embedding="decoder").eval()
     batch = net.collate([net.featurize(small(scenes["argoverse2"]))])
     before = tensors_of(batch)
     with torch.no_grad():
@@ -162,7 +162,7 @@ def test_embeddings_and_predictions_are_se2_invariant(scenes: dict[str, Scenario
                                                       shift: tuple[float, float]) -> None:
     torch.manual_seed(0)
     scene = small(scenes["argoverse2"])
-    net = build("qcnet32").eval()
+    net = build("qcnet32", ssl_embedding="decoder").eval()
     agent_ssl = build("qcnet32", ssl_embedding="agent").eval()
     base = net.collate([net.featurize(scene)])
     moved = net.collate([net.featurize(transformed(scene, angle, shift))])
@@ -184,8 +184,9 @@ def test_embeddings_and_predictions_are_se2_invariant(scenes: dict[str, Scenario
 # --- SSL embeddings --------------------------------------------------------------------------------------------
 
 def test_ssl_embeddings_and_their_weights(scenes: dict[str, Scenario]) -> None:
-    decoder = build("qcnet32")
-    agent = build("qcnet32", ssl_embedding="agent")
+    decoder = build("qcnet32", ssl_embedding="decoder")
+    agent = build("qcnet32")  # the default
+    assert agent.ssl_embedding_kind == "agent"
     assert agent.ssl_decoder is None and agent.ssl_embed_dim == agent.embed_dim
     assert set(agent.ssl_state_dict()) == set(agent.encoder_state_dict())
     keys = set(decoder.ssl_state_dict())
@@ -294,7 +295,7 @@ def test_the_model_reads_no_label(scenes: dict[str, Scenario]) -> None:
     predictions: nothing in the model reads the labels (QCNet's own query mask, "has a label", would)."""
     torch.manual_seed(0)
     scene = small(scenes["argoverse2"])
-    net = build("qcnet32").eval()
+    net = build("qcnet32", ssl_embedding="decoder").eval()
     full = net.collate([net.featurize(scene)])
     cut = net.collate([net.featurize(window(scene, scene.current_step - net.history_steps + 1, net.history_steps))])
     assert full.track_id == cut.track_id and bool(full.y_valid.any()) and not bool(cut.y_valid.any())
