@@ -41,6 +41,7 @@ class HeldOutSet:
         scenarios: list[Scenario] = []
         pairs: list[WindowPair] = []
         skipped: Counter = Counter()
+        read = 0
         for scenario in ShardStream(list(shards), shuffle_buffer=1, seed=seed, skip_corrupt=skip_corrupt):
             if future_steps_of(scenario) * scenario.dt + 1e-9 >= max(horizons_s):
                 scenarios.append(scenario)
@@ -53,7 +54,8 @@ class HeldOutSet:
                                          else "no agent valid over both windows")] += 1
             else:
                 pairs.append(pair)
-            if len(scenarios) + skipped["linear probe: future shorter than the last horizon"] >= limit:
+            read += 1
+            if read == limit:
                 break
         return cls(scenarios, pairs, history, tuple(horizons_s), skipped)
 

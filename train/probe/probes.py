@@ -38,7 +38,8 @@ def probe_targets(index: AgentIndex, scenarios: Sequence[Scenario], heldout: Hel
         s = scenarios[b]
         r = lookups[b].get(tid)
         c = s.current_step
-        steps = [c + k for k in heldout.horizon_steps(s)]
+        ks = np.array(heldout.horizon_steps(s))
+        steps = c + ks
         if r is None or not s.valid[r, c] or steps[-1] >= s.num_native_steps or not s.valid[r, steps].all():
             continue
         seen = np.flatnonzero(s.valid[r, :c])
@@ -46,7 +47,6 @@ def probe_targets(index: AgentIndex, scenarios: Sequence[Scenario], heldout: Hel
             continue
         xy = s.position[r, :, :2].astype(np.float64)
         velocity = (xy[c] - xy[seen[-1]]) / (c - seen[-1])
-        ks = np.array(heldout.horizon_steps(s), dtype=np.float64)
         cos, sin = np.cos(headings[i]), np.sin(headings[i])
         rotation = np.array([[cos, sin], [-sin, cos]])  # scene -> agent frame
         rows.append(i)
