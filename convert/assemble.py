@@ -12,9 +12,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-
-from ..schema import ARRAY_FIELDS, SCHEMA_VERSION, Scenario
-from .config import ConvertConfig
+from smartpretrain.convert.config import ConvertConfig
+from smartpretrain.schema import ARRAY_FIELDS, SCHEMA_VERSION, Scenario
 
 
 def wrap_angle(radians: np.ndarray) -> np.ndarray:

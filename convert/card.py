@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from .config import CONVERTER_VERSION, ConvertConfig
+from smartpretrain.convert.config import CONVERTER_VERSION, ConvertConfig
 
 
 @dataclass(frozen=True)

@@ -7,17 +7,16 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
-
-from ..schema import DEFAULT_CODEC
-from ..schema.cli_help import finish
-from ..schema.codec import CODECS
-from ..schema.setio import OutputError, describe_os_error, ensure_output_dir
-from .config import DEFAULT_HORIZON, ConvertConfig, map_spacing_warning
-from .datasets import DATASETS, SAMPLE_SPLITS, get_format, get_sample_writer
-from .errors import OutputConflict
-from .job_array import PartError, part_from_environment
-from .summary import format_summary
-from .writer import convert_split
+from smartpretrain.convert.config import DEFAULT_HORIZON, ConvertConfig, map_spacing_warning
+from smartpretrain.convert.datasets import DATASETS, SAMPLE_SPLITS, get_format, get_sample_writer
+from smartpretrain.convert.errors import OutputConflict
+from smartpretrain.convert.job_array import PartError, part_from_environment
+from smartpretrain.convert.summary import format_summary
+from smartpretrain.convert.writer import convert_split
+from smartpretrain.schema import DEFAULT_CODEC
+from smartpretrain.schema.cli_help import finish
+from smartpretrain.schema.codec import CODECS
+from smartpretrain.schema.setio import OutputError, describe_os_error, ensure_output_dir
 
 app = typer.Typer(
     help="Convert motion-forecasting datasets from their native layout into SmartPretrain shards "
@@ -142,7 +141,7 @@ def argoverse1(
     workers: WorkersOpt = 1, part: PartOpt = "0/1", codec: CodecOpt = DEFAULT_CODEC, quiet: QuietOpt = False,
 ) -> None:
     """Convert Argoverse 1 forecasting sequences (50 steps at 10 Hz; 20 in test_obs) with cropped city maps."""
-    from .argoverse1.city_map import map_fingerprint
+    from smartpretrain.convert.argoverse1.city_map import map_fingerprint
 
     _run_converter("argoverse1", src, out, split, map_spacing, horizon, tracks, shard_size, workers, part, codec,
                    quiet, map_radius_m=map_radius, map_dir=str(map_dir), map_fingerprint=map_fingerprint(map_dir))

@@ -7,7 +7,7 @@ import json
 from dataclasses import asdict, dataclass, field
 from functools import cached_property
 
-from ..schema import DEFAULT_CODEC, SCHEMA_VERSION
+from smartpretrain.schema import DEFAULT_CODEC, SCHEMA_VERSION
 
 CONVERTER_VERSION = "0.2.0"
 TRACK_POLICIES = ("complete", "all")

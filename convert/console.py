@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
-from ..schema.extras import run_console
+from smartpretrain.schema.extras import run_console
 
 
 def _app():
-    from .cli import app
+    from smartpretrain.convert.cli import app
 
     return app
 

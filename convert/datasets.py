@@ -10,10 +10,10 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from ..schema import Scenario
-from .config import ConvertConfig
-from .inputs import InputRef
-from .tracks import TrackStats
+from smartpretrain.convert.config import ConvertConfig
+from smartpretrain.convert.inputs import InputRef
+from smartpretrain.convert.tracks import TrackStats
+from smartpretrain.schema import Scenario
 
 # A reader takes one input item (a path, or "path#record" for formats with many scenarios per file).
 Reader = Callable[[str, str, ConvertConfig], tuple[Scenario, TrackStats]]
@@ -42,16 +42,16 @@ class NativeFormat:
 def get_format(name: str) -> NativeFormat:
     """Import only the format asked for: each pulls its own parsers (pyarrow, polars, protobuf)."""
     if name == "argoverse2":
-        from .argoverse2.discover import discover, item_inputs
-        from .argoverse2.read import read_scenario
+        from smartpretrain.convert.argoverse2.discover import discover, item_inputs
+        from smartpretrain.convert.argoverse2.read import read_scenario
     elif name == "argoverse1":
-        from .argoverse1.discover import discover, item_inputs, shared_inputs
-        from .argoverse1.read import prepare, read_scenario
+        from smartpretrain.convert.argoverse1.discover import discover, item_inputs, shared_inputs
+        from smartpretrain.convert.argoverse1.read import prepare, read_scenario
 
         return NativeFormat(name, discover, read_scenario, item_inputs, prepare, shared_inputs)
     elif name == "waymo":
-        from .waymo.discover import discover, item_inputs
-        from .waymo.read import read_scenario
+        from smartpretrain.convert.waymo.discover import discover, item_inputs
+        from smartpretrain.convert.waymo.read import read_scenario
     else:
         raise KeyError(f"unknown dataset {name!r}; known: {', '.join(DATASETS)}")
     return NativeFormat(name, discover, read_scenario, item_inputs)
@@ -76,11 +76,11 @@ SAMPLE_SPLITS: dict[str, SampleSplits] = {
 def get_sample_writer(name: str) -> SampleWriter:
     """Import only the writer asked for: each pulls its own serializer (av2 + pandas, polars, the WOMD protos)."""
     if name == "argoverse2":
-        from .argoverse2.write import write_sample_set
+        from smartpretrain.convert.argoverse2.write import write_sample_set
     elif name == "argoverse1":
-        from .argoverse1.write import write_sample_set
+        from smartpretrain.convert.argoverse1.write import write_sample_set
     elif name == "waymo":
-        from .waymo.write import write_sample_set
+        from smartpretrain.convert.waymo.write import write_sample_set
     else:
         raise KeyError(f"unknown dataset {name!r}; known: {', '.join(DATASETS)}")
     return write_sample_set

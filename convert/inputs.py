@@ -31,8 +31,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import crc32c
-
-from ..schema.setio import atomic_write
+from smartpretrain.schema.setio import atomic_write
 
 CHUNK_BYTES = 1 << 20
 STAT_SUFFIX = ".stat.json"

@@ -8,9 +8,8 @@ vectorized, in `build`, so every dataset gets the same map contract.
 from __future__ import annotations
 
 import numpy as np
-
-from ..schema import EdgeType, PolylineType
-from .geometry import resample_polylines
+from smartpretrain.convert.geometry import resample_polylines
+from smartpretrain.schema import EdgeType, PolylineType
 
 # attribute -> (dtype, value for polylines that do not carry it)
 _ATTRS: dict[str, tuple[type, object]] = {

@@ -5,7 +5,7 @@ from __future__ import annotations
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
-    from .writer import ConversionResult
+    from smartpretrain.convert.writer import ConversionResult
 
 
 STALE_SHOWN = 3  # stale shards named in the summary (each is also printed when the run starts)

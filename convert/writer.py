@@ -24,10 +24,25 @@ from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
-from ..schema import AgentType, ValidationError, encode, validate
-from ..schema.manifest import MANIFEST_FORMAT, MANIFEST_NAME, SKIPPED_NAME, member_name
-from ..schema.progress import progress_bar
-from ..schema.setio import (
+from smartpretrain.convert.card import build_card
+from smartpretrain.convert.config import ConvertConfig, config_differences
+from smartpretrain.convert.datasets import NativeFormat, get_format
+from smartpretrain.convert.errors import OutputConflict, SkipScenario
+from smartpretrain.convert.inputs import (
+    InputRef,
+    SharedInputs,
+    changed_input,
+    fingerprint,
+    merge_refs,
+    read_stats,
+    write_stats,
+)
+from smartpretrain.convert.parent_watch import exit_if_orphaned, watch_parent
+from smartpretrain.convert.tracks import TrackStats
+from smartpretrain.schema import AgentType, ValidationError, encode, validate
+from smartpretrain.schema.manifest import MANIFEST_FORMAT, MANIFEST_NAME, SKIPPED_NAME, member_name
+from smartpretrain.schema.progress import progress_bar
+from smartpretrain.schema.setio import (
     atomic_write,
     member_digests,
     record_entry,
@@ -37,14 +52,7 @@ from ..schema.setio import (
     tar_bytes,
     write_record,
 )
-from ..schema.setio import sample_key as shard_key
-from .card import build_card
-from .config import ConvertConfig, config_differences
-from .datasets import NativeFormat, get_format
-from .errors import OutputConflict, SkipScenario
-from .inputs import InputRef, SharedInputs, changed_input, fingerprint, merge_refs, read_stats, write_stats
-from .parent_watch import exit_if_orphaned, watch_parent
-from .tracks import TrackStats
+from smartpretrain.schema.setio import sample_key as shard_key
 
 CHECK_BAR_FROM_SHARDS = 16  # a progress bar for checking a previous run's shards, from this many shards on
 

@@ -1,7 +1,7 @@
 """Schema v1: the normalized scenario record shared by every dataset, and its byte encoding."""
 
-from .codec import DEFAULT_CODEC, DecodeError, decode, encode
-from .enums import (
+from smartpretrain.schema.codec import DEFAULT_CODEC, DecodeError, decode, encode
+from smartpretrain.schema.enums import (
     AgentType,
     EdgeType,
     FieldSource,
@@ -13,9 +13,9 @@ from .enums import (
     TrackCategory,
     TurnDirection,
 )
-from .scenario import ARRAY_FIELDS, META_FIELDS, SCHEMA_VERSION, Scenario
-from .validate import ValidationError, validate
-from .versioning import SchemaVersionError, check_compatible
+from smartpretrain.schema.scenario import ARRAY_FIELDS, META_FIELDS, SCHEMA_VERSION, Scenario
+from smartpretrain.schema.validate import ValidationError, validate
+from smartpretrain.schema.versioning import SchemaVersionError, check_compatible
 
 __all__ = [
     "ARRAY_FIELDS",

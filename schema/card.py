@@ -6,7 +6,7 @@ with what their converter config says (track policy, map spacing) and no licence
 
 from __future__ import annotations
 
-from .mixing import map_spacing, track_policy
+from smartpretrain.schema.mixing import map_spacing, track_policy
 
 NO_CARD = "no dataset card (set written before schema 1.3): see the source dataset's own terms"
 

@@ -13,9 +13,9 @@ import fnmatch
 import json
 from pathlib import Path
 
-from .manifest import MANIFEST_NAME, ManifestError, find_manifests, load_manifest
-from .setio import atomic_write
-from .versioning import SchemaVersionError
+from smartpretrain.schema.manifest import MANIFEST_NAME, ManifestError, find_manifests, load_manifest
+from smartpretrain.schema.setio import atomic_write
+from smartpretrain.schema.versioning import SchemaVersionError
 
 INDEX_NAME = "index.json"
 INDEX_FORMAT = "smartpretrain.index"

@@ -13,23 +13,22 @@ from pathlib import Path
 
 import numpy as np
 import typer
-
-from .card import card_lines, license_name
-from .cli_help import finish
-from .codec import CODECS, DecodeError, decode
-from .extras import missing_extra
-from .manifest import ManifestError
-from .mixing import mixing_problem, track_policy
-from .progress import progress_bar
-from .scenario import ARRAY_FIELDS, Scenario
-from .setio import OutputError, describe_os_error, ensure_output_dir
-from .shardfile import ShardError, iter_shard
-from .shards import iter_scenarios
-from .shardset import ShardSet
-from .show import DEFAULT_RADIUS_M
-from .storage import RemoteError
-from .validate import ValidationError, skip_list_failures, validate
-from .versioning import SchemaVersionError
+from smartpretrain.schema.card import card_lines, license_name
+from smartpretrain.schema.cli_help import finish
+from smartpretrain.schema.codec import CODECS, DecodeError, decode
+from smartpretrain.schema.extras import missing_extra
+from smartpretrain.schema.manifest import ManifestError
+from smartpretrain.schema.mixing import mixing_problem, track_policy
+from smartpretrain.schema.progress import progress_bar
+from smartpretrain.schema.scenario import ARRAY_FIELDS, Scenario
+from smartpretrain.schema.setio import OutputError, describe_os_error, ensure_output_dir
+from smartpretrain.schema.shardfile import ShardError, iter_shard
+from smartpretrain.schema.shards import iter_scenarios
+from smartpretrain.schema.shardset import ShardSet
+from smartpretrain.schema.show import DEFAULT_RADIUS_M
+from smartpretrain.schema.storage import RemoteError
+from smartpretrain.schema.validate import ValidationError, skip_list_failures, validate
+from smartpretrain.schema.versioning import SchemaVersionError
 
 app = typer.Typer(help="Inspect and manage SmartPretrain shard sets (schema/SCHEMA.md): ls, dump, validate, stats, "
                        "show, merge, filter, split, check-leakage, index, mirror, serve (schema/SERVING.md).",
@@ -217,7 +216,7 @@ def stats(
 ) -> None:
     """Per-dataset report: scenarios, agents by type/category, complete vs incomplete tracks before filtering,
     valid-length histogram, polylines by type, points per polyline, skip reasons. Checks every sha256."""
-    from . import stats as stats_mod
+    from smartpretrain.schema import stats as stats_mod
 
     for option, target, folder in (
             ("--json", json_out, None if json_out is None or str(json_out) == "-" else json_out.parent),
@@ -277,7 +276,7 @@ def show(
     """Draw a scenario: map polylines by type (single-point features as markers), agent histories (solid) and
     futures (dashed) coloured by type, focal (star) and ego (square) at the current step; --radius metres around
     the focal agent."""
-    from . import show as show_mod
+    from smartpretrain.schema import show as show_mod
 
     pixels = _size(size)
     if all_ == (scenario is not None):
@@ -307,8 +306,8 @@ def merge(
 ) -> None:
     """Join the part manifests of one split into one complete, checked manifest. Refuses parts made with another
     schema or converter config (naming both), and any shard missing or not matching its sha256."""
-    from .merge import MergeError
-    from .merge import merge as merge_parts
+    from smartpretrain.schema.merge import MergeError
+    from smartpretrain.schema.merge import merge as merge_parts
 
     _output_dir(out.parent if out.suffix == ".json" else out, "--out", out)
     try:
@@ -323,7 +322,7 @@ def merge(
 
 
 def _ids(ids: list[str] | None, ids_file: Path | None) -> frozenset[str]:
-    from .select import read_ids
+    from smartpretrain.schema.select import read_ids
 
     return frozenset(ids or ()) | (read_ids(ids_file) if ids_file else frozenset())
 
@@ -354,7 +353,7 @@ def filter_cmd(
 ) -> None:
     """Write a new shard set (same format, valid for `validate`) with the scenarios that match every criterion
     (no criterion: all of them, e.g. to re-encode a set with --codec)."""
-    from .select import Criteria, SelectError, filter_sets, read_ids
+    from smartpretrain.schema.select import Criteria, SelectError, filter_sets, read_ids
 
     _output_dir(out, "--out")
     try:
@@ -380,7 +379,7 @@ def split_cmd(
     codec: str = typer.Option(None, help="Re-encode the samples with this codec (default: keep the source's)."),
 ) -> None:
     """Partition shard sets into new named splits, by id lists or by city; samples get the new split name."""
-    from .select import SelectError, read_ids, split_sets
+    from smartpretrain.schema.select import SelectError, read_ids, split_sets
 
     _output_dir(out, "--out")
     try:
@@ -404,7 +403,7 @@ def check_leakage(
     content: bool = typer.Option(False, "--content", help="Also flag identical agent tracks under other ids."),
 ) -> None:
     """Report scenario ids present in more than one split or set (exit code 1 when any is found)."""
-    from . import leakage
+    from smartpretrain.schema import leakage
 
     try:
         rep = leakage.check(list(paths), content=content)
@@ -429,7 +428,7 @@ def index_cmd(
     """Write DIR/index.json: every set under DIR (dataset, split, schema, codec, track policy, counts, manifest
     path), so a reader given the root URL of a static server or bucket can see what is there (schema/SERVING.md).
     Run it again after adding a set; upload it after the sets."""
-    from .catalog import write_index
+    from smartpretrain.schema.catalog import write_index
 
     if not root.is_dir():
         raise _fail(f"{root}: not a folder")
@@ -457,7 +456,7 @@ def mirror(
     """Download shard sets with every check (manifest, each record against index_sha256, each shard's size and
     sha256, each member against member_sha256), resumably: files land under temp names and are renamed when
     checked, the manifest last; a rerun keeps the shards already verified and fetches the rest."""
-    from .mirror import mirror as mirror_sets
+    from smartpretrain.schema.mirror import mirror as mirror_sets
 
     _output_dir(dest, "DIR")
     failed = 0
@@ -489,7 +488,7 @@ def serve(
     """Serve a shard tree over HTTP for a quick share: Range requests (206/416), no directory traversal, immutable
     caching for shards; GET / (and /index.json) lists the sets. For production see schema/SERVING.md (nginx,
     object stores)."""
-    from .serve import make_server, serve_until_interrupted
+    from smartpretrain.schema.serve import make_server, serve_until_interrupted
 
     try:
         server = make_server(root, host, port, quiet)

@@ -12,9 +12,8 @@ from typing import Any
 
 import msgpack
 import numpy as np
-
-from .scenario import ARRAY_FIELDS, META_FIELDS, SCHEMA_VERSION, Scenario
-from .versioning import check_compatible
+from smartpretrain.schema.scenario import ARRAY_FIELDS, META_FIELDS, SCHEMA_VERSION, Scenario
+from smartpretrain.schema.versioning import check_compatible
 
 FORMAT_NAME = "smartpretrain.scenario"
 DEFAULT_CODEC = "blosc2-zstd"

@@ -12,9 +12,8 @@ from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
-
-from .codec import decode, sample_meta
-from .shardset import ShardSet
+from smartpretrain.schema.codec import decode, sample_meta
+from smartpretrain.schema.shardset import ShardSet
 
 
 def content_fingerprint(blob: bytes) -> str:

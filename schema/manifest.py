@@ -5,8 +5,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from .scenario import SCHEMA_VERSION
-from .versioning import check_compatible
+from smartpretrain.schema.scenario import SCHEMA_VERSION
+from smartpretrain.schema.versioning import check_compatible
 
 MANIFEST_NAME = "manifest.json"
 SKIPPED_NAME = "skipped.jsonl"

@@ -16,9 +16,9 @@ from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 
-from .manifest import MANIFEST_FORMAT, MANIFEST_NAME, SKIPPED_NAME, ManifestError, check_manifest
-from .setio import atomic_write, record_name, sha256_file
-from .versioning import parse_version
+from smartpretrain.schema.manifest import MANIFEST_FORMAT, MANIFEST_NAME, SKIPPED_NAME, ManifestError, check_manifest
+from smartpretrain.schema.setio import atomic_write, record_name, sha256_file
+from smartpretrain.schema.versioning import parse_version
 
 PART_GLOB = "manifest.part-*-of-*.json"
 

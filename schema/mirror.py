@@ -19,14 +19,20 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path, PurePosixPath
 
-from .catalog import select_entries, write_index
-from .manifest import MANIFEST_NAME, SKIPPED_NAME, ManifestError
-from .progress import progress_bar
-from .setio import atomic_write, sha256_file
-from .shardfile import ShardError, member_digest_mismatch, record_members, tar_members, verify_record_bytes
-from .shardset import ShardSet, split_selection
-from .storage import RemoteError
-from .versioning import SchemaVersionError
+from smartpretrain.schema.catalog import select_entries, write_index
+from smartpretrain.schema.manifest import MANIFEST_NAME, SKIPPED_NAME, ManifestError
+from smartpretrain.schema.progress import progress_bar
+from smartpretrain.schema.setio import atomic_write, sha256_file
+from smartpretrain.schema.shardfile import (
+    ShardError,
+    member_digest_mismatch,
+    record_members,
+    tar_members,
+    verify_record_bytes,
+)
+from smartpretrain.schema.shardset import ShardSet, split_selection
+from smartpretrain.schema.storage import RemoteError
+from smartpretrain.schema.versioning import SchemaVersionError
 
 _TEMP = re.compile(r"^\.(.+)\.tmp-(\d+)$")  # setio.atomic_write's temp names
 

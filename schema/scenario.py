@@ -11,8 +11,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-
-from .enums import FieldSource
+from smartpretrain.schema.enums import FieldSource
 
 SCHEMA_VERSION = (Path(__file__).with_name("VERSION")).read_text().strip()
 

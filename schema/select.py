@@ -13,12 +13,12 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from .codec import CODECS, decode, encode
-from .manifest import MANIFEST_NAME
-from .scenario import SCHEMA_VERSION, Scenario
-from .setio import SetWriter, agent_type_counts, sample_key, track_block
-from .shardset import ShardSet
-from .storage import is_url
+from smartpretrain.schema.codec import CODECS, decode, encode
+from smartpretrain.schema.manifest import MANIFEST_NAME
+from smartpretrain.schema.scenario import SCHEMA_VERSION, Scenario
+from smartpretrain.schema.setio import SetWriter, agent_type_counts, sample_key, track_block
+from smartpretrain.schema.shardset import ShardSet
+from smartpretrain.schema.storage import is_url
 
 
 class SelectError(ValueError):

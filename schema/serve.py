@@ -17,7 +17,7 @@ import re
 import urllib.parse
 from pathlib import Path
 
-from .catalog import INDEX_NAME, build_index, index_bytes
+from smartpretrain.schema.catalog import INDEX_NAME, build_index, index_bytes
 
 CHUNK = 1 << 20
 IMMUTABLE = "public, max-age=31536000, immutable"

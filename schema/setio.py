@@ -21,9 +21,8 @@ from collections.abc import Iterable
 from pathlib import Path
 
 import numpy as np
-
-from .manifest import MANIFEST_NAME, MEMBER_SUFFIX, SKIPPED_NAME
-from .scenario import Scenario
+from smartpretrain.schema.manifest import MANIFEST_NAME, MEMBER_SUFFIX, SKIPPED_NAME
+from smartpretrain.schema.scenario import Scenario
 
 _UNSAFE = re.compile(r"[^A-Za-z0-9_-]")
 
@@ -241,7 +240,7 @@ class SetWriter:
 
 
 def agent_type_counts(scenarios: Iterable[Scenario]) -> dict[str, int]:
-    from .enums import AgentType
+    from smartpretrain.schema.enums import AgentType
 
     counts: Counter = Counter()
     for sc in scenarios:

@@ -14,7 +14,7 @@ import tarfile
 from collections.abc import Iterator
 from pathlib import Path
 
-from .manifest import MEMBER_SUFFIX
+from smartpretrain.schema.manifest import MEMBER_SUFFIX
 
 Member = tuple[str, int, int]  # (key, data offset in the tar, size)
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 from collections.abc import Iterator
 from pathlib import Path
 
-from .shardset import Sample, ShardSet
+from smartpretrain.schema.shardset import Sample, ShardSet
 
 
 def iter_scenarios(spec: str | Path, verify: bool = True) -> Iterator[Sample]:

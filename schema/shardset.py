@@ -17,10 +17,10 @@ from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from .catalog import check_index, index_entry, select_entries
-from .codec import DecodeError, decode
-from .scenario import Scenario
-from .shardfile import (
+from smartpretrain.schema.catalog import check_index, index_entry, select_entries
+from smartpretrain.schema.codec import DecodeError, decode
+from smartpretrain.schema.scenario import Scenario
+from smartpretrain.schema.shardfile import (
     Member,
     ShardError,
     iter_shard,
@@ -30,7 +30,7 @@ from .shardfile import (
     verify_record_bytes,
     verify_shard_bytes,
 )
-from .storage import LocalStorage, RemoteError, Storage, is_url, storage_for
+from smartpretrain.schema.storage import LocalStorage, RemoteError, Storage, is_url, storage_for
 
 
 def _with_selection(spec: str | Path, select: str | None) -> tuple[str, str | None]:

@@ -10,13 +10,12 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
-
-from .codec import decode
-from .enums import AgentType, PolylineType
-from .scenario import Scenario
-from .setio import sample_key
-from .shards import iter_scenarios
-from .shardset import ShardSet
+from smartpretrain.schema.codec import decode
+from smartpretrain.schema.enums import AgentType, PolylineType
+from smartpretrain.schema.scenario import Scenario
+from smartpretrain.schema.setio import sample_key
+from smartpretrain.schema.shards import iter_scenarios
+from smartpretrain.schema.shardset import ShardSet
 
 MAP_STYLE: dict[int, tuple[str, float, str]] = {  # PolylineType -> (colour, line width, line style)
     PolylineType.LANE_CENTERLINE: ("#9e9e9e", 0.8, "--"),

@@ -13,12 +13,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-
-from .codec import decode
-from .enums import AgentType, PolylineType, TrackCategory
-from .manifest import SKIPPED_NAME, ManifestError
-from .progress import progress_bar
-from .shardset import ShardSet
+from smartpretrain.schema.codec import decode
+from smartpretrain.schema.enums import AgentType, PolylineType, TrackCategory
+from smartpretrain.schema.manifest import SKIPPED_NAME, ManifestError
+from smartpretrain.schema.progress import progress_bar
+from smartpretrain.schema.shardset import ShardSet
 
 
 def _enum_name(enum: type, value: int) -> str:

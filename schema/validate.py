@@ -7,8 +7,7 @@ import json
 from typing import TYPE_CHECKING
 
 import numpy as np
-
-from .enums import (
+from smartpretrain.schema.enums import (
     AgentType,
     EdgeType,
     FieldSource,
@@ -20,12 +19,12 @@ from .enums import (
     TrackCategory,
     TurnDirection,
 )
-from .manifest import MANIFEST_NAME, SKIPPED_NAME
-from .scenario import ARRAY_FIELDS, PROVENANCE_FIELDS, SCHEMA_VERSION, Scenario
-from .versioning import SchemaVersionError, check_compatible
+from smartpretrain.schema.manifest import MANIFEST_NAME, SKIPPED_NAME
+from smartpretrain.schema.scenario import ARRAY_FIELDS, PROVENANCE_FIELDS, SCHEMA_VERSION, Scenario
+from smartpretrain.schema.versioning import SchemaVersionError, check_compatible
 
 if TYPE_CHECKING:  # only for the annotation: validating a scenario needs no shard reading
-    from .shardset import ShardSet
+    from smartpretrain.schema.shardset import ShardSet
 
 TRACK_FILTERS = ("complete", "all")
 # Float32 coordinates of a few km keep ~1e-4 m; the spacing check allows that plus a relative slack.

@@ -1,6 +1,6 @@
 """The layers' dependency rules, read from every import of the package's source (tests may import anything):
 schema imports neither convert nor train; train never imports convert; convert never imports train. And every
-package folder is listed in pyproject.toml, so an installed (non-editable) package has all of them."""
+source folder is a package that setup.py's derived list installs."""
 
 from __future__ import annotations
 
@@ -75,9 +75,15 @@ def test_the_check_sees_a_forbidden_import_however_it_is_written(where: str, sou
     assert violations(REPO / where, source), source
 
 
-def test_every_package_folder_is_listed_in_pyproject() -> None:
-    tomllib = pytest.importorskip("tomllib")
-    config = tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"]
-    listed = set(config["packages"])
-    folders = {module_name(init) for layer in LAYERS for init in (REPO / layer).rglob("__init__.py")}
-    assert folders == listed, f"not listed: {sorted(folders - listed)}; listed but absent: {sorted(listed - folders)}"
+def test_every_source_folder_is_a_package_the_build_finds() -> None:
+    """setup.py derives the package list from the folders holding an `__init__.py`: a folder of sources without
+    one would be left out of a (non-editable) install, and every derived package must import by its name."""
+    import importlib.util
+    import runpy
+
+    derived = runpy.run_path(str(REPO / "setup.py"), run_name="not_main")["layer_packages"]()
+    folders = {p.parent for layer in LAYERS for p in (REPO / layer).rglob("*.py")}
+    missing = sorted(str(f.relative_to(REPO)) for f in folders if not (f / "__init__.py").exists())
+    assert not missing, f"source folders without __init__.py (left out of the wheel): {missing}"
+    assert {module_name(init) for layer in LAYERS for init in (REPO / layer).rglob("__init__.py")} == set(derived)
+    assert all(importlib.util.find_spec(name) for name in derived)

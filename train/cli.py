@@ -13,9 +13,8 @@ from typing import Annotated
 import numpy as np
 import typer
 from smartpretrain.schema.cli_help import finish
-
-from .tasks.configs import FinetuneConfig, PretrainConfig
-from .tasks.scoring import DEFAULT_SCORED_SET, SCORED_SETS
+from smartpretrain.train.tasks.configs import FinetuneConfig, PretrainConfig
+from smartpretrain.train.tasks.scoring import DEFAULT_SCORED_SET, SCORED_SETS
 
 app = typer.Typer(help=__doc__, no_args_is_help=True, add_completion=False, rich_markup_mode=None)
 
@@ -43,9 +42,9 @@ def clear_errors() -> Iterator[None]:
     """Errors of the inputs, the run folder or the machine (a corrupt shard without --skip-corrupt, an --out that
     cannot be written, a damaged checkpoint, a full disk) as one line naming the path and the reason, exit 1:
     their messages say everything, a traceback would only bury them. Errors of the code keep their traceback."""
-    from .mae.model import UnsupportedBackbone
-    from .runtime.loop import DATA_ERRORS, TrainingError
-    from .runtime.run_folder import RunFolderError
+    from smartpretrain.train.mae.model import UnsupportedBackbone
+    from smartpretrain.train.runtime.loop import DATA_ERRORS, TrainingError
+    from smartpretrain.train.runtime.run_folder import RunFolderError
 
     try:
         yield
@@ -59,7 +58,7 @@ def clear_errors() -> Iterator[None]:
 def _refuse_used_out(out: str) -> None:
     """A new run may not reuse a folder whose run has checkpoints; one without (it stopped before its first
     checkpoint) is started again in place by the loop, which says so. Checks that --out can be written, first."""
-    from .runtime.run_folder import RunFolder
+    from smartpretrain.train.runtime.run_folder import RunFolder
 
     folder = RunFolder(out)
     if folder.has_checkpoint():
@@ -102,7 +101,7 @@ TensorBoardOpt = Annotated[bool | None, typer.Option(
 
 def check_tensorboard(requested: bool | None) -> bool:
     """--tensorboard without the package is refused before any work."""
-    from .runtime.metrics_sink import TensorBoardMissing, wants_tensorboard
+    from smartpretrain.train.runtime.metrics_sink import TensorBoardMissing, wants_tensorboard
 
     try:
         return wants_tensorboard(requested)
@@ -126,7 +125,7 @@ CompileOpt = Annotated[bool, typer.Option(
 
 
 def check_precision(precision: str) -> str:
-    from .runtime.precision import PRECISIONS
+    from smartpretrain.train.runtime.precision import PRECISIONS
 
     if precision not in PRECISIONS:
         raise typer.BadParameter(f"one of {', '.join(PRECISIONS)}, got {precision!r}", param_hint="--precision")
@@ -222,8 +221,8 @@ def pretrain(
     Under torchrun (`torchrun --nproc-per-node 8 -m smartpretrain.train.cli pretrain ...`, or `make pretrain
     GPUS=8`) every process is one DDP rank; --batch-size is per rank.
     """
-    from .tasks.pretrain import PretrainConfig
-    from .tasks.pretrain import pretrain as run_pretrain
+    from smartpretrain.train.tasks.pretrain import PretrainConfig
+    from smartpretrain.train.tasks.pretrain import pretrain as run_pretrain
 
     to_tensorboard = check_tensorboard(tensorboard)
     if resume is not None:
@@ -233,9 +232,9 @@ def pretrain(
     else:
         if not shards:
             raise typer.BadParameter("give at least one --shards", param_hint="--shards")
-        from .data.views import PAIR_SAMPLINGS
-        from .ssl.trl import RECON_LOSSES
-        from .ssl.variant import SSL_VARIANTS
+        from smartpretrain.train.data.views import PAIR_SAMPLINGS
+        from smartpretrain.train.ssl.trl import RECON_LOSSES
+        from smartpretrain.train.ssl.variant import SSL_VARIANTS
 
         if recon_loss is not None and recon_loss not in RECON_LOSSES:
             raise typer.BadParameter(f"one of {', '.join(RECON_LOSSES)}", param_hint="--recon-loss")
@@ -243,7 +242,7 @@ def pretrain(
             raise typer.BadParameter(f"one of {', '.join(SSL_VARIANTS)}", param_hint="--ssl-variant")
         if pair_sampling not in PAIR_SAMPLINGS:
             raise typer.BadParameter(f"one of {', '.join(PAIR_SAMPLINGS)}", param_hint="--pair-sampling")
-        from .tasks.configs import OBJECTIVES
+        from smartpretrain.train.tasks.configs import OBJECTIVES
 
         if objective not in OBJECTIVES:
             raise typer.BadParameter(f"one of {', '.join(OBJECTIVES)}", param_hint="--objective")
@@ -266,7 +265,7 @@ def pretrain(
             raise typer.BadParameter("--probe-every needs --probe-shards", param_hint="--probe-shards")
     with clear_errors():
         if resume is None and config.objective == "mae":
-            from .mae.model import check_backbone
+            from smartpretrain.train.mae.model import check_backbone
 
             check_backbone(config.backbone(), config.model)
         if resume is None:
@@ -284,8 +283,8 @@ def models(
 ) -> None:
     """The registered backbones: presets, parameter counts, and the pre-training and fine-tuning recipes that
     fill unset schedule options."""
-    from .backbones import build, families, recipe
-    from .backbones.registry import family_of, presets, pretrain_options
+    from smartpretrain.train.backbones import build, families, recipe
+    from smartpretrain.train.backbones.registry import family_of, presets, pretrain_options
 
     if presets_only:
         for name in presets():
@@ -316,8 +315,8 @@ def export_encoder(
         "than half of its random initialisation (short runs), then online.")] = "auto",
 ) -> None:
     """Write the pre-trained encoder weights (a plain state dict + what model they belong to) for fine-tuning."""
-    from .tasks.export import export_encoder as do_export
-    from .tasks.export import read_encoder
+    from smartpretrain.train.tasks.export import export_encoder as do_export
+    from smartpretrain.train.tasks.export import read_encoder
 
     with clear_errors():
         try:
@@ -371,9 +370,9 @@ def finetune(
     tensorboard: TensorBoardOpt = None,
 ) -> None:
     """Fine-tune a backbone with its own supervised loss on downstream samples (or train it from scratch)."""
-    from .tasks.export import read_encoder
-    from .tasks.finetune import FinetuneConfig
-    from .tasks.finetune import finetune as run_finetune
+    from smartpretrain.train.tasks.export import read_encoder
+    from smartpretrain.train.tasks.finetune import FinetuneConfig
+    from smartpretrain.train.tasks.finetune import finetune as run_finetune
 
     to_tensorboard = check_tensorboard(tensorboard)
     if resume is not None:
@@ -423,7 +422,7 @@ def eval_command(
     Scores exactly each leaderboard's agents (AV1 AGENT, AV2 focal track, WOMD tracks_to_predict) unless
     --scored multi-agent. Several runs give one comparison table (e.g. pre-trained vs from scratch).
     """
-    from .tasks.evaluate import evaluate, format_table
+    from smartpretrain.train.tasks.evaluate import evaluate, format_table
 
     if not shards:
         raise typer.BadParameter("give at least one --shards", param_hint="--shards")
@@ -433,7 +432,7 @@ def eval_command(
         results = {str(run): evaluate(run, list(shards), batch_size=batch_size, device=device, progress=progress,
                                       scored=scored) for run in runs}
         if to_tensorboard:
-            from .runtime.metrics_sink import log_evaluation
+            from smartpretrain.train.runtime.metrics_sink import log_evaluation
 
             for run in runs:
                 log_evaluation(run, results[str(run)])
@@ -465,10 +464,10 @@ def probe(
     """Probe a frozen encoder on held-out shards, in seconds and without fine-tuning: cross-window retrieval
     (top-1/top-5 beside chance), a ridge probe of the displacement at +1/+2/+3 s against constant velocity, and
     embedding health (effective rank, mean pairwise cosine: collapse shows there)."""
-    from .probe.heldout import HeldOutSet
-    from .probe.probes import run_probes
-    from .probe.report import format_probes
-    from .probe.source import probe_backbone
+    from smartpretrain.train.probe.heldout import HeldOutSet
+    from smartpretrain.train.probe.probes import run_probes
+    from smartpretrain.train.probe.report import format_probes
+    from smartpretrain.train.probe.source import probe_backbone
 
     if not shards:
         raise typer.BadParameter("give at least one --shards (held-out shards)", param_hint="--shards")
@@ -505,7 +504,7 @@ def predict(
     scored: ScoredSet = DEFAULT_SCORED_SET,
 ) -> None:
     """Predict the scored agents of every scenario: K modes with probabilities, to parquet (+ PNGs)."""
-    from .tasks.evaluate import predict as run_predict
+    from smartpretrain.train.tasks.evaluate import predict as run_predict
 
     if not shards:
         raise typer.BadParameter("give at least one --shards", param_hint="--shards")
@@ -525,8 +524,8 @@ def show_reconstruction(
         "--shards", help="Where to find the scenario (default: the run's own shard sets).")] = None,
 ) -> None:
     """Draw window t, the true window t' and its reconstruction from window t (the run's epoch-0 pair)."""
-    from .plots.reconstruction import draw, find_scenario, reconstruction_pair
-    from .tasks.pretrain import PretrainConfig
+    from smartpretrain.train.plots.reconstruction import draw, find_scenario, reconstruction_pair
+    from smartpretrain.train.tasks.pretrain import PretrainConfig
 
     sources = list(shards) if shards else PretrainConfig.from_run(run).shards
     try:

@@ -35,8 +35,7 @@ from dataclasses import dataclass, fields
 from pathlib import Path
 
 import numpy as np
-
-from ...schema import EdgeType, TurnDirection
+from smartpretrain.schema import EdgeType, TurnDirection
 
 MAP_GLOB = "pruned_argoverse_*_vector_map.xml"
 GRID_CELL_M = 64.0  # lane segments are ~10-60 m: each lands in 1-4 cells, a 100 m query touches ~25 cells

@@ -9,8 +9,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import polars as pl
-
-from ..errors import SkipScenario
+from smartpretrain.convert.errors import SkipScenario
 
 COLUMNS = ("TIMESTAMP", "TRACK_ID", "OBJECT_TYPE", "X", "Y", "CITY_NAME")
 NUMERIC = ("TIMESTAMP", "X", "Y")

@@ -7,9 +7,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from ..config import ConvertConfig
-from ..inputs import InputRef
-from .city_map import MAP_GLOB
+from smartpretrain.convert.argoverse1.city_map import MAP_GLOB
+from smartpretrain.convert.config import ConvertConfig
+from smartpretrain.convert.inputs import InputRef
 
 
 def _csvs(folder: Path) -> list[str]:

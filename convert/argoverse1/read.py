@@ -29,15 +29,14 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-
-from ...schema import AgentType, EdgeType, FieldSource, PolylineType, Scenario, TrackCategory
-from ..assemble import NativeTracks, assemble_scenario
-from ..config import ConvertConfig
-from ..errors import SkipScenario
-from ..gc_pause import gc_paused
-from ..map_builder import MapBuilder
-from ..tracks import TrackStats, select_tracks
-from .city_map import CityMap, MapFormatError, load_city_map, preload_city_maps
+from smartpretrain.convert.argoverse1.city_map import CityMap, MapFormatError, load_city_map, preload_city_maps
+from smartpretrain.convert.assemble import NativeTracks, assemble_scenario
+from smartpretrain.convert.config import ConvertConfig
+from smartpretrain.convert.errors import SkipScenario
+from smartpretrain.convert.gc_pause import gc_paused
+from smartpretrain.convert.map_builder import MapBuilder
+from smartpretrain.convert.tracks import TrackStats, select_tracks
+from smartpretrain.schema import AgentType, EdgeType, FieldSource, PolylineType, Scenario, TrackCategory
 
 DATASET = "argoverse1"
 SOURCE_VERSION = "argoverse-forecasting-v1.1"
@@ -120,7 +119,9 @@ def read_scenario(item: str | Path, split: str, config: ConvertConfig) -> tuple[
 
 
 def _read_scenario(path: Path, split: str, config: ConvertConfig) -> tuple[Scenario, TrackStats]:
-    from .csv_table import read_csv_table  # imports polars: only in the processes that read CSVs
+    from smartpretrain.convert.argoverse1.csv_table import (
+        read_csv_table,  # imports polars: only in the processes that read CSVs
+    )
 
     frame = read_csv_table(path)
     ts = frame["TIMESTAMP"].to_numpy()

@@ -28,12 +28,11 @@ from pathlib import Path
 
 import numpy as np
 import polars as pl
-
-from ...schema import EdgeType
-from ...schema.progress import progress_bar
-from ..sample import Scene, scenario_seed, simulate_scene
-from .city_map import CityMap, parse_city_map
-from .read import OBSERVED_STEPS
+from smartpretrain.convert.argoverse1.city_map import CityMap, parse_city_map
+from smartpretrain.convert.argoverse1.read import OBSERVED_STEPS
+from smartpretrain.convert.sample import Scene, scenario_seed, simulate_scene
+from smartpretrain.schema import EdgeType
+from smartpretrain.schema.progress import progress_bar
 
 __all__ = ["CITY_MAP_FILES", "MapLane", "city_map_xml", "sequence_id", "write_city_map", "write_lattice_maps",
            "write_sample", "write_sample_set"]

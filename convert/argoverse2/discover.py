@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from ..inputs import InputRef
+from smartpretrain.convert.inputs import InputRef
 
 NATIVE_SUFFIXES = (".parquet", ".json")
 

@@ -17,8 +17,14 @@ import orjson
 import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
-
-from ...schema import (
+from smartpretrain.convert.argoverse2.discover import NATIVE_SUFFIXES, scenario_files
+from smartpretrain.convert.assemble import NativeTracks, assemble_scenario, wrap_angle
+from smartpretrain.convert.config import ConvertConfig
+from smartpretrain.convert.errors import SkipScenario
+from smartpretrain.convert.gc_pause import gc_paused
+from smartpretrain.convert.map_builder import MapBuilder
+from smartpretrain.convert.tracks import TrackStats, select_tracks
+from smartpretrain.schema import (
     AgentType,
     EdgeType,
     FieldSource,
@@ -28,13 +34,6 @@ from ...schema import (
     Scenario,
     TrackCategory,
 )
-from ..assemble import NativeTracks, assemble_scenario, wrap_angle
-from ..config import ConvertConfig
-from ..errors import SkipScenario
-from ..gc_pause import gc_paused
-from ..map_builder import MapBuilder
-from ..tracks import TrackStats, select_tracks
-from .discover import NATIVE_SUFFIXES, scenario_files
 
 DATASET = "argoverse2"
 NATIVE_DT_S = 0.1  # AV2 is recorded at 10 Hz; a scenario whose timestamps say otherwise is skipped

@@ -27,9 +27,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import pandas as pd
-
-from ...schema.progress import progress_bar
-from ..sample import Scene, scenario_seed, simulate_scene
+from smartpretrain.convert.sample import Scene, scenario_seed, simulate_scene
+from smartpretrain.schema.progress import progress_bar
 
 if TYPE_CHECKING:
     from av2.datasets.motion_forecasting.data_schema import ArgoverseScenario

@@ -26,8 +26,16 @@ inside the junction or where two flows join one exit lane; pedestrians do not in
 
 from __future__ import annotations
 
-from .scene import CITIES, STATIC_OBJECT_TYPES, Scene, SceneAgent, SceneArea, SceneCrosswalk, SceneLane
-from .simulate import scenario_seed, simulate_scene
+from smartpretrain.convert.sample.scene import (
+    CITIES,
+    STATIC_OBJECT_TYPES,
+    Scene,
+    SceneAgent,
+    SceneArea,
+    SceneCrosswalk,
+    SceneLane,
+)
+from smartpretrain.convert.sample.simulate import scenario_seed, simulate_scene
 
 __all__ = [
     "CITIES",

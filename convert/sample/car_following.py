@@ -3,10 +3,9 @@
 from __future__ import annotations
 
 import numpy as np
-
-from .movers import Mover
-from .road_network import RoadNetwork
-from .signals import GREEN, YELLOW
+from smartpretrain.convert.sample.movers import Mover
+from smartpretrain.convert.sample.road_network import RoadNetwork
+from smartpretrain.convert.sample.signals import GREEN, YELLOW
 
 
 def run_idm(

@@ -6,10 +6,9 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-
-from .road_network import RoadNetwork
-from .signals import GREEN
-from .sizes import draw_size
+from smartpretrain.convert.sample.road_network import RoadNetwork
+from smartpretrain.convert.sample.signals import GREEN
+from smartpretrain.convert.sample.sizes import draw_size
 
 
 @dataclass

@@ -3,10 +3,9 @@
 from __future__ import annotations
 
 import numpy as np
-
-from .ground import Ground
-from .scene import STATIC_OBJECT_TYPES, SceneAgent
-from .traffic import RawMotion
+from smartpretrain.convert.sample.ground import Ground
+from smartpretrain.convert.sample.scene import STATIC_OBJECT_TYPES, SceneAgent
+from smartpretrain.convert.sample.traffic import RawMotion
 
 
 def _runs(mask: np.ndarray) -> list[tuple[int, int]]:

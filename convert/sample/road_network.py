@@ -11,10 +11,17 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-
-from .curves import MotionPath, angle_diff, arc_length, bezier, resample_jittered, rot90, tangents
-from .ground import Ground
-from .scene import SceneArea, SceneCrosswalk, SceneLane
+from smartpretrain.convert.sample.curves import (
+    MotionPath,
+    angle_diff,
+    arc_length,
+    bezier,
+    resample_jittered,
+    rot90,
+    tangents,
+)
+from smartpretrain.convert.sample.ground import Ground
+from smartpretrain.convert.sample.scene import SceneArea, SceneCrosswalk, SceneLane
 
 _LANE_STEP, _LANE_JITTER = 1.95, 0.012  # real AV2 centrelines: ~1.95 m median spacing, never above ~2.0 m
 

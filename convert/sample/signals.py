@@ -7,7 +7,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 if TYPE_CHECKING:
-    from .road_network import Arm
+    from smartpretrain.convert.sample.road_network import Arm
 
 GREEN, YELLOW, RED = 0, 1, 2
 

@@ -5,12 +5,11 @@ from __future__ import annotations
 import uuid
 
 import numpy as np
-
-from .ground import Ground
-from .observation import observe
-from .road_network import build_network
-from .scene import CITIES, Scene
-from .traffic import simulate_traffic
+from smartpretrain.convert.sample.ground import Ground
+from smartpretrain.convert.sample.observation import observe
+from smartpretrain.convert.sample.road_network import build_network
+from smartpretrain.convert.sample.scene import CITIES, Scene
+from smartpretrain.convert.sample.traffic import simulate_traffic
 
 
 def scenario_seed(seed: int, index: int) -> int:

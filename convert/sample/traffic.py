@@ -6,13 +6,12 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-
-from .car_following import run_idm
-from .curves import MotionPath
-from .movers import mover_states, spawn_movers
-from .road_network import RoadNetwork
-from .signals import light_states
-from .sizes import draw_size
+from smartpretrain.convert.sample.car_following import run_idm
+from smartpretrain.convert.sample.curves import MotionPath
+from smartpretrain.convert.sample.movers import mover_states, spawn_movers
+from smartpretrain.convert.sample.road_network import RoadNetwork
+from smartpretrain.convert.sample.signals import light_states
+from smartpretrain.convert.sample.sizes import draw_size
 
 
 @dataclass

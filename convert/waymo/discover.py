@@ -16,8 +16,15 @@ from __future__ import annotations
 import glob
 from pathlib import Path
 
-from ..inputs import InputRef
-from .tfrecord import FOOTER_BYTES, HEADER_BYTES, TF_EXAMPLE_PREFIX_BYTES, looks_like_tf_example, read_prefix, scan
+from smartpretrain.convert.inputs import InputRef
+from smartpretrain.convert.waymo.tfrecord import (
+    FOOTER_BYTES,
+    HEADER_BYTES,
+    TF_EXAMPLE_PREFIX_BYTES,
+    looks_like_tf_example,
+    read_prefix,
+    scan,
+)
 
 PATTERN = "*.tfrecord*"
 EMPTY_FILE = "empty file"

@@ -27,13 +27,12 @@ edges are built with numpy.
 from __future__ import annotations
 
 import numpy as np
+from smartpretrain.convert.config import ConvertConfig
+from smartpretrain.convert.errors import SkipScenario
+from smartpretrain.convert.map_builder import MapBuilder
+from smartpretrain.convert.waymo.records import byte_records, put_in_xyz_order, xyz_order
+from smartpretrain.schema import EdgeType, LaneType, MarkType, PolylineType, RoadEdgeType
 from waymo_open_dataset.protos import scenario_pb2
-
-from ...schema import EdgeType, LaneType, MarkType, PolylineType, RoadEdgeType
-from ..config import ConvertConfig
-from ..errors import SkipScenario
-from ..map_builder import MapBuilder
-from .records import byte_records, put_in_xyz_order, xyz_order
 
 GAP_SPLIT_M = 5.0
 MPH_TO_MPS = 0.44704

@@ -22,20 +22,19 @@ from pathlib import Path
 
 import numpy as np
 from google.protobuf.message import DecodeError
+from smartpretrain.convert.assemble import NativeTracks, assemble_scenario, wrap_angle
+from smartpretrain.convert.config import ConvertConfig
+from smartpretrain.convert.errors import SkipScenario
+from smartpretrain.convert.gc_pause import gc_paused
+from smartpretrain.convert.tracks import TrackStats, select_tracks
+from smartpretrain.convert.waymo.discover import EMPTY_FILE, parse_item
+from smartpretrain.convert.waymo.map_features import GAP_SPLIT_M, build_map
+from smartpretrain.convert.waymo.signals import read_signals
+from smartpretrain.convert.waymo.tfrecord import RecordError, looks_like_tf_example, read_record
+from smartpretrain.convert.waymo.track_states import track_arrays
+from smartpretrain.convert.waymo.wire import locate
+from smartpretrain.schema import AgentType, FieldSource, Scenario, TrackCategory
 from waymo_open_dataset.protos import scenario_pb2
-
-from ...schema import AgentType, FieldSource, Scenario, TrackCategory
-from ..assemble import NativeTracks, assemble_scenario, wrap_angle
-from ..config import ConvertConfig
-from ..errors import SkipScenario
-from ..gc_pause import gc_paused
-from ..tracks import TrackStats, select_tracks
-from .discover import EMPTY_FILE, parse_item
-from .map_features import GAP_SPLIT_M, build_map
-from .signals import read_signals
-from .tfrecord import RecordError, looks_like_tf_example, read_record
-from .track_states import track_arrays
-from .wire import locate
 
 __all__ = ["GAP_SPLIT_M", "read_scenario", "scenario_from_proto"]
 

@@ -10,11 +10,10 @@ every one has the common shape (its three fields in any order), else read throug
 from __future__ import annotations
 
 import numpy as np
+from smartpretrain.convert.errors import SkipScenario
+from smartpretrain.convert.waymo.records import byte_records, put_in_xyz_order, xyz_order
+from smartpretrain.schema import SignalState
 from waymo_open_dataset.protos import scenario_pb2
-
-from ...schema import SignalState
-from ..errors import SkipScenario
-from .records import byte_records, put_in_xyz_order, xyz_order
 
 _MAX_SIGNAL = int(max(SignalState))
 

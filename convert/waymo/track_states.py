@@ -12,10 +12,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from smartpretrain.convert.errors import SkipScenario
+from smartpretrain.convert.waymo.records import byte_records
 from waymo_open_dataset.protos import scenario_pb2
-
-from ..errors import SkipScenario
-from .records import byte_records
 
 # The canonical wire shape, in protobuf's own (field-number) order: ObjectState {2..4: doubles, 5..10: floats, 11:
 # bool} = 59 bytes behind key 0x1a (Track field 3) + length. Records whose fields come in another order (allowed by

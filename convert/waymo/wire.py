@@ -6,8 +6,8 @@ It runs once per record on the hot path, so the walk is written out inline (see 
 
 from __future__ import annotations
 
-from .map_features import POINTS_FIELD
-from .tfrecord import read_varint
+from smartpretrain.convert.waymo.map_features import POINTS_FIELD
+from smartpretrain.convert.waymo.tfrecord import read_varint
 
 
 def _first(buf: bytes, start: int, end: int, number: int) -> int:

@@ -26,11 +26,10 @@ import math
 from pathlib import Path
 
 import numpy as np
+from smartpretrain.convert.sample import Scene, SceneLane, scenario_seed, simulate_scene
+from smartpretrain.convert.waymo.tfrecord import read_varint, write_records
+from smartpretrain.schema.progress import progress_bar
 from waymo_open_dataset.protos import map_pb2, scenario_pb2
-
-from ...schema.progress import progress_bar
-from ..sample import Scene, SceneLane, scenario_seed, simulate_scene
-from .tfrecord import read_varint, write_records
 
 __all__ = ["NUM_STEPS", "CURRENT_STEP", "reverse_field_order", "scene_to_proto", "write_sample", "write_sample_set"]
 

@@ -5,10 +5,10 @@ A location with no scheme of the table below is a local path. Add a scheme by wr
 
 from __future__ import annotations
 
-from .base import RemoteError, RemoteFileNotFound, Storage
-from .fsspec import FsspecStorage
-from .http import HttpStorage
-from .local import LocalStorage
+from smartpretrain.schema.storage.base import RemoteError, RemoteFileNotFound, Storage
+from smartpretrain.schema.storage.fsspec import FsspecStorage
+from smartpretrain.schema.storage.http import HttpStorage
+from smartpretrain.schema.storage.local import LocalStorage
 
 BACKENDS: dict[str, type[Storage]] = {"http://": HttpStorage, "https://": HttpStorage, "s3://": FsspecStorage,
                                       "gs://": FsspecStorage}

@@ -14,8 +14,8 @@ from abc import ABC, abstractmethod
 from collections.abc import Callable
 from typing import TypeVar
 
-from ..catalog import INDEX_NAME
-from ..manifest import ManifestError, check_manifest
+from smartpretrain.schema.catalog import INDEX_NAME
+from smartpretrain.schema.manifest import ManifestError, check_manifest
 
 T = TypeVar("T")
 

@@ -4,10 +4,10 @@ from __future__ import annotations
 
 from typing import Any
 
-from ..catalog import INDEX_NAME
-from ..manifest import MANIFEST_NAME, ManifestError
-from .base import RemoteError, Storage, with_retries
-from .urls import join_url, parent_url
+from smartpretrain.schema.catalog import INDEX_NAME
+from smartpretrain.schema.manifest import MANIFEST_NAME, ManifestError
+from smartpretrain.schema.storage.base import RemoteError, Storage, with_retries
+from smartpretrain.schema.storage.urls import join_url, parent_url
 
 PACKAGES = {"s3://": "s3fs", "gs://": "gcsfs"}  # scheme -> the fsspec implementation it needs
 

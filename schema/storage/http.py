@@ -11,10 +11,10 @@ from __future__ import annotations
 import urllib.error
 import urllib.request
 
-from ..catalog import INDEX_NAME
-from ..manifest import MANIFEST_NAME
-from .base import RemoteError, RemoteFileNotFound, Storage, with_retries
-from .urls import join_url, parent_url
+from smartpretrain.schema.catalog import INDEX_NAME
+from smartpretrain.schema.manifest import MANIFEST_NAME
+from smartpretrain.schema.storage.base import RemoteError, RemoteFileNotFound, Storage, with_retries
+from smartpretrain.schema.storage.urls import join_url, parent_url
 
 GONE = (404, 410)  # statuses that say the file is not there
 # What a folder without an index answers for `<folder>/index.json`: not found, or (S3 and other stores that do not

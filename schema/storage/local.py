@@ -5,8 +5,8 @@ from __future__ import annotations
 import mmap
 from pathlib import Path
 
-from ..manifest import find_manifests, load_manifest
-from .base import Storage
+from smartpretrain.schema.manifest import find_manifests, load_manifest
+from smartpretrain.schema.storage.base import Storage
 
 
 class LocalStorage(Storage):

@@ -62,7 +62,7 @@ def test_core_dependencies_are_the_reader_only():
 def _copy_sources(dest: Path) -> Path:
     """The files a wheel is built from, copied (a build in the worktree would leave build/ and egg-info there)."""
     dest.mkdir()
-    for name in ("pyproject.toml", "README.md"):
+    for name in ("pyproject.toml", "setup.py", "README.md"):
         shutil.copy(REPO / name, dest / name)
     for package in ("schema", "convert", "train"):
         shutil.copytree(REPO / package, dest / package, ignore=shutil.ignore_patterns("__pycache__"))

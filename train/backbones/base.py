@@ -75,7 +75,7 @@ class Prediction:
     def full_precision(self) -> Prediction:
         """The same prediction with half-precision (bf16/fp16) tensors in float32: what losses read under
         autocast (runtime/precision.py). float32 and float64 stay as they are."""
-        from ..runtime.precision import full_precision
+        from smartpretrain.train.runtime.precision import full_precision
 
         # Every field, of this class or of a backbone's subclass (QCNet's proposal, HPNet's per-step predictions):
         # the backbone's own loss reads them.

@@ -5,8 +5,8 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any
 
-from .base import Backbone
-from .recipe import DEFAULT_FINETUNE, DEFAULT_PRETRAIN, RECIPE_KINDS, Recipe
+from smartpretrain.train.backbones.base import Backbone
+from smartpretrain.train.backbones.recipe import DEFAULT_FINETUNE, DEFAULT_PRETRAIN, RECIPE_KINDS, Recipe
 
 _PRESETS: dict[str, tuple[str, dict[str, Any]]] = {}
 _FAMILIES: dict[str, Callable[..., Backbone]] = {}
@@ -42,7 +42,7 @@ def _load_builtin() -> None:
     import importlib
     import pkgutil
 
-    from . import __path__ as package_path
+    from smartpretrain.train.backbones import __path__ as package_path
 
     for module in pkgutil.iter_modules(package_path):
         if module.ispkg and module.name not in _NOT_MODELS:

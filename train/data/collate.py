@@ -13,8 +13,7 @@ from collections.abc import Sequence
 import numpy as np
 import torch
 from smartpretrain.schema import Scenario
-
-from .views import WindowPair
+from smartpretrain.train.data.views import WindowPair
 
 
 def _pad_windows(windows: Sequence[Scenario], history: int) -> dict[str, torch.Tensor]:

@@ -11,10 +11,9 @@ from __future__ import annotations
 from collections.abc import Iterator
 
 from smartpretrain.schema import Scenario
+from smartpretrain.train.data.pairs import SkippedScenario
+from smartpretrain.train.data.stream import ShardStream, SkippedSample
 from torch.utils.data import IterableDataset
-
-from .pairs import SkippedScenario
-from .stream import ShardStream, SkippedSample
 
 
 def future_steps_of(scenario: Scenario) -> int:

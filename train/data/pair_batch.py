@@ -25,10 +25,9 @@ from typing import Any
 
 import numpy as np
 import torch
-
-from ..backbones.base import AgentIndex, Backbone
-from ..frames import to_agent_frame
-from .views import WindowPair
+from smartpretrain.train.backbones.base import AgentIndex, Backbone
+from smartpretrain.train.data.views import WindowPair
+from smartpretrain.train.frames import to_agent_frame
 
 
 @dataclass

@@ -15,10 +15,9 @@ from dataclasses import dataclass
 
 import numpy as np
 from smartpretrain.schema import Scenario
+from smartpretrain.train.data.stream import ShardStream, SkippedSample
+from smartpretrain.train.data.views import WindowPair, draw_window_starts, pair_at
 from torch.utils.data import IterableDataset
-
-from .stream import ShardStream, SkippedSample
-from .views import WindowPair, draw_window_starts, pair_at
 
 
 @dataclass(frozen=True)

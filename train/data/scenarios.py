@@ -29,9 +29,8 @@ from smartpretrain.schema.scenario import Scenario
 from smartpretrain.schema.shardfile import ShardError
 from smartpretrain.schema.shardset import LoadedShard, ShardSet
 from smartpretrain.schema.versioning import SchemaVersionError
+from smartpretrain.train.data.sample_split import consumer_positions
 from torch.utils.data import IterableDataset, get_worker_info
-
-from .sample_split import consumer_positions
 
 
 def _layout(explicit: int | None, env: str, from_dist: Callable[[], int], default: int) -> int:

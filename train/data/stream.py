@@ -48,9 +48,8 @@ from smartpretrain.schema.scenario import Scenario
 from smartpretrain.schema.shardfile import ShardError
 from smartpretrain.schema.shardset import LoadedShard, ShardSet
 from smartpretrain.schema.versioning import SchemaVersionError
+from smartpretrain.train.data.plan import epoch_order, largest_remainder, rank_positions, worker_positions
 from torch.utils.data import IterableDataset, get_worker_info
-
-from .plan import epoch_order, largest_remainder, rank_positions, worker_positions
 
 
 @dataclass(frozen=True)

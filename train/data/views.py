@@ -22,8 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from smartpretrain.schema import Scenario
-
-from ..frames import to_agent_frame
+from smartpretrain.train.frames import to_agent_frame
 
 # Per-agent, per-step arrays ([A, T, ...]); cut in time and filtered by row.
 _AGENT_STEP_FIELDS = ("position", "heading", "velocity", "size", "valid", "heading_valid", "velocity_valid")

@@ -20,14 +20,13 @@ from collections.abc import Sequence
 from typing import Any
 
 import torch
+from smartpretrain.train.backbones.base import Backbone, MaskedTokenBackbone, Tokens
+from smartpretrain.train.backbones.layers.scene_tokens import SceneLayout
+from smartpretrain.train.backbones.layers.transformer import TransformerBlock
+from smartpretrain.train.mae.defaults import DEFAULT_AGENT_MASK_RATIO, DEFAULT_LANE_MASK_RATIO, DEFAULT_LOSS_WEIGHTS
+from smartpretrain.train.mae.masking import complementary_agent_mask, lane_mask
 from torch import nn
 from torch.nn import functional as F
-
-from ..backbones.base import Backbone, MaskedTokenBackbone, Tokens
-from ..backbones.layers.scene_tokens import SceneLayout
-from ..backbones.layers.transformer import TransformerBlock
-from .defaults import DEFAULT_AGENT_MASK_RATIO, DEFAULT_LANE_MASK_RATIO, DEFAULT_LOSS_WEIGHTS
-from .masking import complementary_agent_mask, lane_mask
 
 GROUPS = ("history", "future", "lane")
 

@@ -16,14 +16,13 @@ from typing import Any
 
 import torch
 from smartpretrain.schema import Scenario
+from smartpretrain.train.backbones.base import Backbone
+from smartpretrain.train.data.downstream import DownstreamSamples
+from smartpretrain.train.data.pairs import SkippedScenario
+from smartpretrain.train.data.stream import ShardStream, SkippedSample
+from smartpretrain.train.mae.model import MaskedAutoencoder
+from smartpretrain.train.runtime.objective import Objective
 from torch import nn
-
-from ..backbones.base import Backbone
-from ..data.downstream import DownstreamSamples
-from ..data.pairs import SkippedScenario
-from ..data.stream import ShardStream, SkippedSample
-from ..runtime.objective import Objective
-from .model import MaskedAutoencoder
 
 
 class WholeScenarios(DownstreamSamples):

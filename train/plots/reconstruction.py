@@ -14,14 +14,13 @@ import numpy as np
 import torch
 from smartpretrain.schema import Scenario
 from smartpretrain.schema.enums import PolylineType
-
-from ..data.pair_batch import collate_pair_batch
-from ..data.pairs import pair_rng
-from ..data.stream import ShardStream
-from ..data.views import WindowPair, draw_window_starts, pair_at
-from ..frames import to_scene_frame
-from ..runtime.run_folder import load_checkpoint
-from ..tasks.pretrain import PretrainConfig
+from smartpretrain.train.data.pair_batch import collate_pair_batch
+from smartpretrain.train.data.pairs import pair_rng
+from smartpretrain.train.data.stream import ShardStream
+from smartpretrain.train.data.views import WindowPair, draw_window_starts, pair_at
+from smartpretrain.train.frames import to_scene_frame
+from smartpretrain.train.runtime.run_folder import load_checkpoint
+from smartpretrain.train.tasks.pretrain import PretrainConfig
 
 
 def find_scenario(shards: list[str], scenario_id: str | None, history: int | None = None) -> Scenario:

@@ -12,11 +12,10 @@ from collections import Counter
 from dataclasses import dataclass, field
 
 from smartpretrain.schema import Scenario
-
-from ..data.downstream import future_steps_of
-from ..data.pairs import pair_rng
-from ..data.stream import ShardStream
-from ..data.views import WindowPair, draw_window_starts, pair_at
+from smartpretrain.train.data.downstream import future_steps_of
+from smartpretrain.train.data.pairs import pair_rng
+from smartpretrain.train.data.stream import ShardStream
+from smartpretrain.train.data.views import WindowPair, draw_window_starts, pair_at
 
 PROBE_HORIZONS_S = (1.0, 2.0, 3.0)
 

@@ -3,11 +3,10 @@
 from __future__ import annotations
 
 import torch
-
-from ..backbones.base import Backbone
-from ..runtime.observer import StepObserver
-from .heldout import HeldOutSet
-from .probes import run_probes
+from smartpretrain.train.backbones.base import Backbone
+from smartpretrain.train.probe.heldout import HeldOutSet
+from smartpretrain.train.probe.probes import run_probes
+from smartpretrain.train.runtime.observer import StepObserver
 
 PREFIX = "probe/"  # metrics.csv columns and TensorBoard tags: probe/retrieval_top1, probe/probe_ade, ...
 

@@ -8,13 +8,12 @@ from typing import Any
 import numpy as np
 import torch
 from smartpretrain.schema import Scenario
-
-from ..backbones.base import AgentIndex, Backbone
-from ..data.pair_batch import collate_pair_batch
-from .health import effective_rank, mean_pairwise_cosine
-from .heldout import HeldOutSet
-from .linear import ProbeTargets, linear_probe
-from .retrieval import RetrievalCounts, retrieval_counts
+from smartpretrain.train.backbones.base import AgentIndex, Backbone
+from smartpretrain.train.data.pair_batch import collate_pair_batch
+from smartpretrain.train.probe.health import effective_rank, mean_pairwise_cosine
+from smartpretrain.train.probe.heldout import HeldOutSet
+from smartpretrain.train.probe.linear import ProbeTargets, linear_probe
+from smartpretrain.train.probe.retrieval import RetrievalCounts, retrieval_counts
 
 
 def _chunks(items: Sequence[Any], size: int) -> list[Sequence[Any]]:

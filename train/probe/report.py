@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from .heldout import HeldOutSet
+from smartpretrain.train.probe.heldout import HeldOutSet
 
 
 def format_probes(values: dict[str, float], what: str, heldout: HeldOutSet, batch_size: int) -> str:

@@ -7,9 +7,8 @@ import pickle
 from pathlib import Path
 
 import torch
-
-from ..backbones import Backbone, build
-from ..tasks.export import ENCODER_FORMAT, encoder_payload
+from smartpretrain.train.backbones import Backbone, build
+from smartpretrain.train.tasks.export import ENCODER_FORMAT, encoder_payload
 
 
 def _payload(source: Path, branch: str) -> dict:

@@ -16,8 +16,7 @@ from typing import Any
 
 import torch
 import torch.distributed as dist
-
-from .distributed import host_group, set_host_group
+from smartpretrain.train.runtime.distributed import host_group, set_host_group
 
 
 @dataclass(frozen=True)

@@ -57,21 +57,20 @@ from smartpretrain.schema.progress import progress_bar
 from smartpretrain.schema.shardfile import ShardError
 from smartpretrain.schema.storage import RemoteError
 from smartpretrain.schema.versioning import SchemaVersionError
+from smartpretrain.train.data.loader import BatchLoader, loader_settings
+from smartpretrain.train.data.pairs import SkippedScenario
+from smartpretrain.train.data.stream import ShardStream, SkippedSample
+from smartpretrain.train.runtime.launch import Launch, all_true, gather_objects, mean_over_ranks
+from smartpretrain.train.runtime.metrics_sink import MetricsSink, run_sink
+from smartpretrain.train.runtime.objective import Objective
+from smartpretrain.train.runtime.observer import StepObserver
+from smartpretrain.train.runtime.optim import build_optimizer
+from smartpretrain.train.runtime.precision import Precision, enable_tf32, resolve_precision
+from smartpretrain.train.runtime.run_folder import RunFolder, RunFolderError, load_checkpoint
 from torch import nn
 from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import IterableDataset
 from tqdm import tqdm
-
-from ..data.loader import BatchLoader, loader_settings
-from ..data.pairs import SkippedScenario
-from ..data.stream import ShardStream, SkippedSample
-from .launch import Launch, all_true, gather_objects, mean_over_ranks
-from .metrics_sink import MetricsSink, run_sink
-from .objective import Objective
-from .observer import StepObserver
-from .optim import build_optimizer
-from .precision import Precision, enable_tf32, resolve_precision
-from .run_folder import RunFolder, RunFolderError, load_checkpoint
 
 # Errors of the data (not of the code) that a DataLoader worker hands to the trainer as they are (see _CarryErrors)
 DATA_ERRORS = (ShardError, ManifestError, SchemaVersionError, DecodeError, RemoteError)

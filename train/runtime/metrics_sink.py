@@ -21,7 +21,7 @@ import re
 from collections.abc import Mapping
 from pathlib import Path
 
-from .run_folder import RunFolder
+from smartpretrain.train.runtime.run_folder import RunFolder
 
 TENSORBOARD_DIR = "tensorboard"
 EVAL_DIR = "eval"  # RUN/tensorboard/eval: evaluations of the run, a TensorBoard run of their own

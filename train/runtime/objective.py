@@ -27,9 +27,8 @@ from collections.abc import Callable, Iterator
 from typing import Any, Protocol
 
 import torch
+from smartpretrain.train.data.stream import ShardStream
 from torch import nn
-
-from ..data.stream import ShardStream
 
 
 class EpochItems(Protocol):

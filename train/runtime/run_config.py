@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, ClassVar, TypeVar
 
 if TYPE_CHECKING:  # torch-free at import: the CLI reads these classes' defaults for its --help
-    from .loop import LoopSettings
+    from smartpretrain.train.runtime.loop import LoopSettings
 
 # Options a recipe fills when a run leaves them unset.
 RECIPE_OPTIONS = ("epochs", "lr", "weight_decay", "warmup_epochs", "warmup_start_lr", "final_lr",
@@ -57,7 +57,7 @@ class RunConfig:
 
     def with_recipe(self: Config) -> Config:
         """A copy whose unset schedule options come from the model's recipe for this command."""
-        from ..backbones import recipe
+        from smartpretrain.train.backbones import recipe
 
         chosen = recipe(self.model, self.command)
         filled = {name: getattr(chosen, name) for name in RECIPE_OPTIONS if getattr(self, name) is None}
@@ -66,7 +66,7 @@ class RunConfig:
         return dataclasses.replace(self, **filled)
 
     def settings(self) -> LoopSettings:
-        from .loop import LoopSettings
+        from smartpretrain.train.runtime.loop import LoopSettings
 
         missing = [name for name in ("epochs", "lr", "weight_decay") if getattr(self, name) is None]
         if missing:
@@ -75,7 +75,7 @@ class RunConfig:
 
     @classmethod
     def from_run(cls: type[Config], run: str | Path) -> Config:
-        from .run_folder import RunFolder
+        from smartpretrain.train.runtime.run_folder import RunFolder
 
         stored = RunFolder(run).read_config()
         names = {f.name for f in dataclasses.fields(cls)}

@@ -6,10 +6,9 @@ from __future__ import annotations
 import math
 
 import torch
+from smartpretrain.train.runtime.distributed import all_reduce_sum, host_sum
+from smartpretrain.train.runtime.precision import autocast_off, full_precision
 from torch import nn
-
-from ..runtime.distributed import all_reduce_sum, host_sum
-from ..runtime.precision import autocast_off, full_precision
 
 
 class GlobalBatchNorm1d(nn.BatchNorm1d):

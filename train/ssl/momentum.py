@@ -11,9 +11,8 @@ import math
 from collections.abc import Iterable
 
 import torch
+from smartpretrain.train.ssl.defaults import DEFAULT_BASE_MOMENTUM
 from torch import nn
-
-from .defaults import DEFAULT_BASE_MOMENTUM
 
 
 def momentum_at(step: int, total_steps: int, base: float = DEFAULT_BASE_MOMENTUM) -> float:

@@ -12,15 +12,14 @@ from collections.abc import Callable, Sequence
 from typing import Any
 
 import torch
+from smartpretrain.train.backbones.base import Backbone
+from smartpretrain.train.data.pair_batch import PairBatch, collate_pair_batch
+from smartpretrain.train.data.pairs import WindowPairs
+from smartpretrain.train.data.stream import ShardStream
+from smartpretrain.train.data.views import WindowPair
+from smartpretrain.train.runtime.objective import Objective
+from smartpretrain.train.ssl.wrapper import SmartPretrain
 from torch import nn
-
-from ..backbones.base import Backbone
-from ..data.pair_batch import PairBatch, collate_pair_batch
-from ..data.pairs import WindowPairs
-from ..data.stream import ShardStream
-from ..data.views import WindowPair
-from ..runtime.objective import Objective
-from .wrapper import SmartPretrain
 
 
 def collate_trainable_pairs(backbone: Backbone, pairs: Sequence[WindowPair]) -> PairBatch | None:

@@ -26,10 +26,9 @@ from __future__ import annotations
 
 import torch
 import torch.nn.functional as F
-
-from ..runtime.distributed import all_gather, all_gather_with_grad, gather_sizes, rank, world_size
-from ..runtime.precision import in_fp32
-from .defaults import DEFAULT_TAU
+from smartpretrain.train.runtime.distributed import all_gather, all_gather_with_grad, gather_sizes, rank, world_size
+from smartpretrain.train.runtime.precision import in_fp32
+from smartpretrain.train.ssl.defaults import DEFAULT_TAU
 
 
 @in_fp32

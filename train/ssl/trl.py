@@ -18,9 +18,8 @@ from typing import Literal
 
 import torch
 import torch.nn.functional as F
-
-from ..runtime.distributed import host_sum, world_size
-from ..runtime.precision import in_fp32
+from smartpretrain.train.runtime.distributed import host_sum, world_size
+from smartpretrain.train.runtime.precision import in_fp32
 
 ReconLoss = Literal["l1", "smooth_l1", "smooth_l1_sum"]
 RECON_LOSSES: tuple[str, ...] = ("l1", "smooth_l1", "smooth_l1_sum")

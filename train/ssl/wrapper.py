@@ -49,16 +49,15 @@ from collections.abc import Iterator
 from typing import cast
 
 import torch
+from smartpretrain.train.backbones.base import Backbone
+from smartpretrain.train.data.pair_batch import PairBatch
+from smartpretrain.train.ssl.defaults import DEFAULT_BASE_MOMENTUM, DEFAULT_LAMBDA, DEFAULT_TAU
+from smartpretrain.train.ssl.heads import GapEmbedding, ReconstructionDecoder, bn_mlp
+from smartpretrain.train.ssl.momentum import ema_update_, momentum_at
+from smartpretrain.train.ssl.tcl import tcl_loss
+from smartpretrain.train.ssl.trl import RECON_LOSSES, ReconLoss, trl_loss
+from smartpretrain.train.ssl.variant import DEFAULT_SSL_VARIANT, ssl_variant
 from torch import nn
-
-from ..backbones.base import Backbone
-from ..data.pair_batch import PairBatch
-from .defaults import DEFAULT_BASE_MOMENTUM, DEFAULT_LAMBDA, DEFAULT_TAU
-from .heads import GapEmbedding, ReconstructionDecoder, bn_mlp
-from .momentum import ema_update_, momentum_at
-from .tcl import tcl_loss
-from .trl import RECON_LOSSES, ReconLoss, trl_loss
-from .variant import DEFAULT_SSL_VARIANT, ssl_variant
 
 
 def _ssl_parameter_names(backbone: Backbone) -> list[str]:

@@ -9,20 +9,19 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, ClassVar
 
-from ..mae.defaults import DEFAULT_AGENT_MASK_RATIO, DEFAULT_LANE_MASK_RATIO, DEFAULT_LOSS_WEIGHTS
-from ..runtime.run_config import RunConfig
-from ..ssl.defaults import DEFAULT_BASE_MOMENTUM, DEFAULT_LAMBDA, DEFAULT_TAU
-from ..ssl.variant import DEFAULT_SSL_VARIANT
+from smartpretrain.train.mae.defaults import DEFAULT_AGENT_MASK_RATIO, DEFAULT_LANE_MASK_RATIO, DEFAULT_LOSS_WEIGHTS
+from smartpretrain.train.runtime.run_config import RunConfig
+from smartpretrain.train.ssl.defaults import DEFAULT_BASE_MOMENTUM, DEFAULT_LAMBDA, DEFAULT_TAU
+from smartpretrain.train.ssl.variant import DEFAULT_SSL_VARIANT
 
 DEFAULT_PROBE_SCENARIOS = 128  # held-out scenarios the probes read
 DEFAULT_PROBE_BATCH = 32  # scenarios per retrieval batch: its candidates, so its chance level
 
 if TYPE_CHECKING:
+    from smartpretrain.train.backbones import Backbone
+    from smartpretrain.train.runtime.objective import Objective
+    from smartpretrain.train.ssl.wrapper import SmartPretrain
     from torch import nn
-
-    from ..backbones import Backbone
-    from ..runtime.objective import Objective
-    from ..ssl.wrapper import SmartPretrain
 
 DEFAULT_PAIR_SAMPLING = "uniform"
 OBJECTIVES = ("smartpretrain", "mae")  # the first is the default
@@ -59,8 +58,8 @@ class PretrainConfig(RunConfig):
     probe_batch_size: int = DEFAULT_PROBE_BATCH
 
     def backbone(self) -> Backbone:
-        from ..backbones import build
-        from ..backbones.registry import pretrain_options
+        from smartpretrain.train.backbones import build
+        from smartpretrain.train.backbones.registry import pretrain_options
 
         options = {**pretrain_options(self.model), **self.model_options}  # the family's, then the run's
         if self.history_steps is not None:
@@ -68,7 +67,7 @@ class PretrainConfig(RunConfig):
         return build(self.model, **options)
 
     def wrapper(self, backbone: Backbone) -> SmartPretrain:
-        from ..ssl.wrapper import SmartPretrain
+        from smartpretrain.train.ssl.wrapper import SmartPretrain
 
         return SmartPretrain(backbone, tau=self.tau, lam=self.lam, use_tcl=self.tcl, use_trl=self.trl,
                              recon_loss=self.recon_loss, variant=self.ssl_variant,
@@ -79,7 +78,7 @@ class PretrainConfig(RunConfig):
         if self.objective not in OBJECTIVES:
             raise ValueError(f"objective must be one of {OBJECTIVES}, got {self.objective!r}")
         if self.objective == "mae":
-            from ..mae.model import MaskedAutoencoder
+            from smartpretrain.train.mae.model import MaskedAutoencoder
 
             return MaskedAutoencoder(backbone, agent_mask_ratio=self.mae_agent_mask_ratio,
                                      lane_mask_ratio=self.mae_lane_mask_ratio, loss_weights=self.mae_loss_weights)
@@ -88,10 +87,10 @@ class PretrainConfig(RunConfig):
     def plug_in(self, model: nn.Module) -> Objective:
         """The loop's objective for `model` (from `trained_module()`)."""
         if self.objective == "mae":
-            from ..mae.objective import MAEObjective
+            from smartpretrain.train.mae.objective import MAEObjective
 
             return MAEObjective(model)  # type: ignore[arg-type]
-        from ..ssl.objective import SmartPretrainObjective
+        from smartpretrain.train.ssl.objective import SmartPretrainObjective
 
         return SmartPretrainObjective(model, seed=self.seed, ordered=self.ordered,  # type: ignore[arg-type]
                                       sampling=self.pair_sampling)

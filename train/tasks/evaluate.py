@@ -19,13 +19,12 @@ import pyarrow.parquet as pq
 import torch
 from smartpretrain.schema import Scenario
 from smartpretrain.schema.progress import progress_bar
-
-from ..backbones import Backbone
-from ..data.stream import ShardStream
-from ..frames import to_scene_frame
-from .finetune import backbone_from_run
-from .metrics import ForecastMetrics
-from .scoring import DEFAULT_SCORED_SET, scored_rows
+from smartpretrain.train.backbones import Backbone
+from smartpretrain.train.data.stream import ShardStream
+from smartpretrain.train.frames import to_scene_frame
+from smartpretrain.train.tasks.finetune import backbone_from_run
+from smartpretrain.train.tasks.metrics import ForecastMetrics
+from smartpretrain.train.tasks.scoring import DEFAULT_SCORED_SET, scored_rows
 
 
 def _batches(shards: list[str], batch_size: int) -> Iterator[list[Scenario]]:
@@ -91,7 +90,7 @@ def predict(run: Path | str, shards: list[str], out: Path | str, *, batch_size: 
     """Predictions of every agent of the `scored` set to `out` (parquet: scenario_id, track_id, mode,
     probability, step, x, y in the dataset's map frame), and PNGs for `scenario_ids` (or the first `png_limit`
     scenarios) to `png_dir`."""
-    from ..plots.predictions import draw_predictions
+    from smartpretrain.train.plots.predictions import draw_predictions
 
     chosen = torch.device(device)
     backbone = backbone_from_run(run)

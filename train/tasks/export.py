@@ -12,10 +12,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import torch
-
-from ..backbones import Backbone
-from ..runtime.run_folder import RunFolder, load_checkpoint
-from ..ssl.momentum import momentum_at
+from smartpretrain.train.backbones import Backbone
+from smartpretrain.train.runtime.run_folder import RunFolder, load_checkpoint
+from smartpretrain.train.ssl.momentum import momentum_at
 
 ENCODER_FORMAT = "smartpretrain.encoder"
 # `branch="auto"` takes the momentum encoder unless more than this share of it is still its random initialisation.
@@ -52,7 +51,7 @@ def choose_branch(branch: str, steps: int, total_steps: int, base_momentum: floa
 def encoder_payload(run: Path | str, branch: str = "auto") -> dict:
     """What `export_encoder` writes, in memory: from a run folder (its last checkpoint) or a checkpoint file of a
     pre-training run (the probes read it without a file)."""
-    from .pretrain import PretrainConfig
+    from smartpretrain.train.tasks.pretrain import PretrainConfig
 
     run = Path(run)
     run_dir = run if run.is_dir() else run.parent.parent

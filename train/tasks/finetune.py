@@ -18,18 +18,17 @@ from typing import Any
 
 import torch
 from smartpretrain.schema import Scenario
+from smartpretrain.train.backbones import Backbone, build
+from smartpretrain.train.data.downstream import DownstreamSamples, future_steps_of
+from smartpretrain.train.data.stream import ShardStream
+from smartpretrain.train.runtime.launch import finished, launch, shutdown
+from smartpretrain.train.runtime.loop import run_loop
+from smartpretrain.train.runtime.objective import Objective
+from smartpretrain.train.runtime.precision import autocast_off
+from smartpretrain.train.runtime.run_folder import RunFolder
+from smartpretrain.train.tasks.configs import FinetuneConfig
+from smartpretrain.train.tasks.export import load_encoder, read_encoder
 from torch import nn
-
-from ..backbones import Backbone, build
-from ..data.downstream import DownstreamSamples, future_steps_of
-from ..data.stream import ShardStream
-from ..runtime.launch import finished, launch, shutdown
-from ..runtime.loop import run_loop
-from ..runtime.objective import Objective
-from ..runtime.precision import autocast_off
-from ..runtime.run_folder import RunFolder
-from .configs import FinetuneConfig
-from .export import load_encoder, read_encoder
 
 
 def first_scenario(shards: list[str], skip_corrupt: bool = False) -> Scenario:
@@ -128,7 +127,7 @@ def finetune(config: FinetuneConfig, *, resume: str | Path | None = None, stop_a
 
 def backbone_from_run(run: str | Path) -> Backbone:
     """The fine-tuned backbone of a run folder (its last checkpoint), in eval mode, on the CPU."""
-    from ..runtime.run_folder import load_checkpoint
+    from smartpretrain.train.runtime.run_folder import load_checkpoint
 
     stored = RunFolder(run).read_config()
     if stored.get("command") != "finetune":

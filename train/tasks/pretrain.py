@@ -14,17 +14,16 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import torch
-
-from ..data.downstream import future_steps_of
-from ..data.stream import ShardStream
-from ..runtime.launch import Launch, finished, launch, shutdown
-from ..runtime.loop import run_loop
-from ..runtime.run_folder import RunFolder
-from .configs import PretrainConfig
+from smartpretrain.train.data.downstream import future_steps_of
+from smartpretrain.train.data.stream import ShardStream
+from smartpretrain.train.runtime.launch import Launch, finished, launch, shutdown
+from smartpretrain.train.runtime.loop import run_loop
+from smartpretrain.train.runtime.run_folder import RunFolder
+from smartpretrain.train.tasks.configs import PretrainConfig
 
 if TYPE_CHECKING:
-    from ..backbones import Backbone
-    from ..probe.observer import ProbeObserver
+    from smartpretrain.train.backbones import Backbone
+    from smartpretrain.train.probe.observer import ProbeObserver
 
 
 def with_data_future(config: PretrainConfig) -> PretrainConfig:
@@ -32,7 +31,7 @@ def with_data_future(config: PretrainConfig) -> PretrainConfig:
     options already name one)."""
     if config.objective != "mae" or "future_steps" in config.model_options:
         return config
-    from .finetune import first_scenario
+    from smartpretrain.train.tasks.finetune import first_scenario
 
     future = future_steps_of(first_scenario(config.shards, config.skip_corrupt))
     if future < 1:
@@ -47,8 +46,8 @@ def probe_observer(config: PretrainConfig, backbone: Backbone, layout: Launch) -
         return None
     if not config.probe_shards:
         raise ValueError("--probe-every needs --probe-shards (held-out shards, not the training ones)")
-    from ..probe.heldout import HeldOutSet
-    from ..probe.observer import ProbeObserver
+    from smartpretrain.train.probe.heldout import HeldOutSet
+    from smartpretrain.train.probe.observer import ProbeObserver
 
     heldout = HeldOutSet.load(config.probe_shards, backbone.history_steps, limit=config.probe_scenarios,
                               skip_corrupt=config.skip_corrupt)

@@ -20,7 +20,7 @@ import numpy as np
 from smartpretrain.schema import Scenario, TrackCategory
 
 if TYPE_CHECKING:  # the CLI reads SCORED_SETS without importing torch
-    from ..backbones.base import AgentIndex
+    from smartpretrain.train.backbones.base import AgentIndex
 
 SCORED_SETS: tuple[str, ...] = ("benchmark", "multi-agent")
 DEFAULT_SCORED_SET = "benchmark"

@@ -2,9 +2,9 @@
 the networks (agent_embedding.py, neighborhood_attention.py, lane_embedding.py, decoder.py), model.py (the Backbone,
 its loss and its tokens for the MAE objective), and here its presets and recipes in the registry."""
 
-from ..recipe import Recipe
-from ..registry import register
-from .model import ForecastMAE
+from smartpretrain.train.backbones.forecast_mae.model import ForecastMAE
+from smartpretrain.train.backbones.recipe import Recipe
+from smartpretrain.train.backbones.registry import register
 
 __all__ = ["ForecastMAE"]
 

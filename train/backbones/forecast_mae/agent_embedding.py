@@ -11,11 +11,10 @@ convolution of each to the top width, top-down linear upsampling and sums, one m
 from __future__ import annotations
 
 import torch
+from smartpretrain.train.backbones.forecast_mae.neighborhood_attention import NeighborhoodAttention1D
+from smartpretrain.train.backbones.layers.drop_path import DropPath
 from torch import nn
 from torch.nn import functional as F
-
-from ..layers.drop_path import DropPath
-from .neighborhood_attention import NeighborhoodAttention1D
 
 
 class NeighborhoodLayer(nn.Module):

@@ -37,10 +37,9 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 from smartpretrain.schema import AgentType, FieldSource, Scenario
-
-from ...frames import to_agent_frame
-from ..tensor_fields import TensorFields
-from .lanes import lane_pieces
+from smartpretrain.train.backbones.forecast_mae.lanes import lane_pieces
+from smartpretrain.train.backbones.tensor_fields import TensorFields
+from smartpretrain.train.frames import to_agent_frame
 
 AGENT_FIELDS = ("x", "speed_diff", "valid", "positions", "center", "angle", "agent_type", "focal", "origin",
                 "frame_heading", "current_valid", "y", "y_valid", "future_ok")

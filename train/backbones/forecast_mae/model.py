@@ -31,16 +31,22 @@ from collections.abc import Sequence
 
 import torch
 from smartpretrain.schema import Scenario
+from smartpretrain.train.backbones.base import AgentIndex, Backbone, MaskedTokenBackbone, Prediction, Tokens, TokenSpec
+from smartpretrain.train.backbones.forecast_mae.agent_embedding import AgentEmbedding
+from smartpretrain.train.backbones.forecast_mae.decoder import MultimodalDecoder, dense_predictor
+from smartpretrain.train.backbones.forecast_mae.features import (
+    LABEL_FIELDS,
+    NUM_AGENT_CLASSES,
+    ForecastMAEBatch,
+    ForecastMAESample,
+    collate,
+    featurize,
+)
+from smartpretrain.train.backbones.forecast_mae.lane_embedding import LaneEmbedding
+from smartpretrain.train.backbones.layers.scene_tokens import SceneLayout
+from smartpretrain.train.backbones.layers.transformer import TransformerBlock
 from torch import nn
 from torch.nn import functional as F
-
-from ..base import AgentIndex, Backbone, MaskedTokenBackbone, Prediction, Tokens, TokenSpec
-from ..layers.scene_tokens import SceneLayout
-from ..layers.transformer import TransformerBlock
-from .agent_embedding import AgentEmbedding
-from .decoder import MultimodalDecoder, dense_predictor
-from .features import LABEL_FIELDS, NUM_AGENT_CLASSES, ForecastMAEBatch, ForecastMAESample, collate, featurize
-from .lane_embedding import LaneEmbedding
 
 HEAD_PREFIXES = ("decoder.", "dense_predictor.")
 FUTURE_PREFIX = "future_embed."

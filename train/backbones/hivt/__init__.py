@@ -1,9 +1,9 @@
 """HiVT (Zhou et al., CVPR 2022): features.py (Scenario → sample → batch), layers.py (the networks), model.py (the
 Backbone and its loss), and here its presets and recipes in the registry."""
 
-from ..recipe import Recipe
-from ..registry import register
-from .model import HiVT
+from smartpretrain.train.backbones.hivt.model import HiVT
+from smartpretrain.train.backbones.recipe import Recipe
+from smartpretrain.train.backbones.registry import register
 
 __all__ = ["HiVT"]
 

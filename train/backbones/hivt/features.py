@@ -36,9 +36,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 from smartpretrain.schema import FieldSource, PolylineType, Scenario, TurnDirection
-
-from ...frames import to_agent_frame
-from ..tensor_fields import TensorFields
+from smartpretrain.train.backbones.tensor_fields import TensorFields
+from smartpretrain.train.frames import to_agent_frame
 
 # Per-agent tensors ([N, ...]) and per-lane-segment tensors ([L, ...]) of a sample; a batch concatenates them.
 AGENT_FIELDS = ("x", "positions", "valid", "bos", "origin", "heading", "current_valid", "y", "y_valid", "agent_type")

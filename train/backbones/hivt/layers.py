@@ -16,14 +16,13 @@ layout of features.HiVTBatch; the agent frame of row n is (origin[n], heading[n]
 from __future__ import annotations
 
 import torch
+from smartpretrain.train.backbones.hivt.features import HiVTBatch
+from smartpretrain.train.backbones.layers.attention import GatedGraphAttention
+from smartpretrain.train.backbones.layers.embeddings import MultipleInputEmbedding, SingleInputEmbedding
+from smartpretrain.train.backbones.layers.graph import complete_graph, radius, radius_graph, take
+from smartpretrain.train.frames import rotate_to_frame
 from torch import nn
 from torch.nn import functional as F
-
-from ...frames import rotate_to_frame
-from ..layers.attention import GatedGraphAttention
-from ..layers.embeddings import MultipleInputEmbedding, SingleInputEmbedding
-from ..layers.graph import complete_graph, radius, radius_graph, take
-from .features import HiVTBatch
 
 
 class AgentAgentAttention(GatedGraphAttention):

@@ -27,14 +27,13 @@ from collections.abc import Sequence
 
 import torch
 from smartpretrain.schema import Scenario
+from smartpretrain.train.backbones.base import AgentIndex, Backbone, Prediction
+from smartpretrain.train.backbones.hivt.features import LABEL_FIELDS, HiVTBatch, HiVTSample, collate, featurize
+from smartpretrain.train.backbones.hivt.layers import GlobalInteractor, LocalEncoder, MLPDecoder
+from smartpretrain.train.backbones.layers.init import init_weights
+from smartpretrain.train.runtime.precision import autocast_off, full_precision
 from torch import nn
 from torch.nn import functional as F
-
-from ...runtime.precision import autocast_off, full_precision
-from ..base import AgentIndex, Backbone, Prediction
-from ..layers.init import init_weights
-from .features import LABEL_FIELDS, HiVTBatch, HiVTSample, collate, featurize
-from .layers import GlobalInteractor, LocalEncoder, MLPDecoder
 
 ENCODER_PREFIXES = ("local_encoder.", "global_interactor.")
 

@@ -7,9 +7,9 @@ for CPU runs and tests. Pre-training builds every preset with one mode token (`n
 preset's six, tiled from the pre-trained one (model.py).
 """
 
-from ..recipe import Recipe
-from ..registry import register
-from .model import HPNet
+from smartpretrain.train.backbones.hpnet.model import HPNet
+from smartpretrain.train.backbones.recipe import Recipe
+from smartpretrain.train.backbones.registry import register
 
 __all__ = ["HPNet"]
 

@@ -13,9 +13,8 @@ modes instead of being recomputed K times.
 from __future__ import annotations
 
 import torch
+from smartpretrain.train.backbones.layers.graph import scatter_sum, segment_softmax, take
 from torch import nn
-
-from ..layers.graph import scatter_sum, segment_softmax, take
 
 
 class GraphAttention(nn.Module):

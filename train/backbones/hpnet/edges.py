@@ -28,8 +28,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
-
-from ..layers.graph import radius, radius_graph, take
+from smartpretrain.train.backbones.layers.graph import radius, radius_graph, take
 
 
 @dataclass

@@ -33,10 +33,9 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 from smartpretrain.schema import PolylineType, Scenario, TurnDirection
-
-from ...frames import to_agent_frame
-from ..tensor_fields import TensorFields
-from .lanes import lane_graph, lanes_near
+from smartpretrain.train.backbones.hpnet.lanes import lane_graph, lanes_near
+from smartpretrain.train.backbones.tensor_fields import TensorFields
+from smartpretrain.train.frames import to_agent_frame
 
 # Per-agent tensors ([N, ...]), per-lane ([L, ...]), per-centreline-segment ([C, ...]), per-lane-edge ([E, ...]).
 AGENT_FIELDS = ("positions", "valid", "motion_length", "step_heading", "origin", "heading", "current_valid",

@@ -13,9 +13,8 @@ are the same up to a translation).
 from __future__ import annotations
 
 import torch
+from smartpretrain.train.backbones.hpnet.features import HPNetBatch
 from torch.nn import functional as F
-
-from .features import HPNetBatch
 
 
 def predicted_steps(valid: torch.Tensor, num_visible_steps: int) -> torch.Tensor:

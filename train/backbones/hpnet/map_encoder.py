@@ -10,14 +10,13 @@ embeddings do not change when the scene is rotated or shifted.
 from __future__ import annotations
 
 import torch
+from smartpretrain.train.backbones.hpnet.attention import GraphAttention
+from smartpretrain.train.backbones.hpnet.edges import RELATION_DIM, relation
+from smartpretrain.train.backbones.hpnet.features import HPNetBatch
+from smartpretrain.train.backbones.hpnet.mlp import TwoLayerMLP
+from smartpretrain.train.backbones.layers.graph import take
 from torch import nn
 from torch.nn import functional as F
-
-from ..layers.graph import take
-from .attention import GraphAttention
-from .edges import RELATION_DIM, relation
-from .features import HPNetBatch
-from .mlp import TwoLayerMLP
 
 NUM_LANE_EDGE_TYPES = 3
 

@@ -26,16 +26,15 @@ from dataclasses import dataclass
 
 import torch
 from smartpretrain.schema import Scenario
+from smartpretrain.train.backbones.base import AgentIndex, Backbone, Prediction
+from smartpretrain.train.backbones.hpnet.edges import RELATION_DIM, Edges, Poses, proposal_edges, refinement_edges
+from smartpretrain.train.backbones.hpnet.features import LABEL_FIELDS, HPNetBatch, HPNetSample, collate, featurize
+from smartpretrain.train.backbones.hpnet.loss import hpnet_loss, predicted_steps
+from smartpretrain.train.backbones.hpnet.map_encoder import MapEncoder
+from smartpretrain.train.backbones.hpnet.mlp import TwoLayerMLP
+from smartpretrain.train.backbones.hpnet.stages import ContextAttention, TripleAttention
+from smartpretrain.train.backbones.layers.init import init_weights
 from torch import nn
-
-from ..base import AgentIndex, Backbone, Prediction
-from ..layers.init import init_weights
-from .edges import RELATION_DIM, Edges, Poses, proposal_edges, refinement_edges
-from .features import LABEL_FIELDS, HPNetBatch, HPNetSample, collate, featurize
-from .loss import hpnet_loss, predicted_steps
-from .map_encoder import MapEncoder
-from .mlp import TwoLayerMLP
-from .stages import ContextAttention, TripleAttention
 
 ENCODER_PREFIXES = ("map_encoder.", "mode_tokens.", "motion_embed.", "lane_relation_embed.",
                     "track_relation_embed.", "history_relation_embed.", "agent_relation_embed.",

@@ -10,10 +10,9 @@ shared by both stages and passed in.
 from __future__ import annotations
 
 import torch
+from smartpretrain.train.backbones.hpnet.attention import GraphAttention
+from smartpretrain.train.backbones.hpnet.edges import Edges
 from torch import nn
-
-from .attention import GraphAttention
-from .edges import Edges
 
 
 class ContextAttention(nn.Module):

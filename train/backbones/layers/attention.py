@@ -5,10 +5,9 @@ from __future__ import annotations
 import math
 
 import torch
+from smartpretrain.train.backbones.layers.graph import scatter_sum, segment_softmax
+from smartpretrain.train.backbones.layers.mlp import feed_forward
 from torch import nn
-
-from .graph import scatter_sum, segment_softmax
-from .mlp import feed_forward
 
 
 class GatedGraphAttention(nn.Module):

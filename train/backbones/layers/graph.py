@@ -12,8 +12,7 @@ Edge convention everywhere: `edge_index[0]` = source j (sends the message), `edg
 from __future__ import annotations
 
 import torch
-
-from ...runtime.precision import full_precision
+from smartpretrain.train.runtime.precision import full_precision
 
 _CHUNK_ELEMENTS = 1 << 24
 

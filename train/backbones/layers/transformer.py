@@ -3,9 +3,8 @@
 from __future__ import annotations
 
 import torch
+from smartpretrain.train.backbones.layers.drop_path import DropPath
 from torch import nn
-
-from .drop_path import DropPath
 
 
 class TransformerBlock(nn.Module):

@@ -7,9 +7,9 @@ Fourier bands, 1 map / 2 agent / 2 decoder layers, radii 150 / 50 / 50 / 150 / 1
 steps so that AV1 and WOMD scenarios give pre-training window pairs, smaller radii) for tests, the demo and benches.
 """
 
-from ..recipe import Recipe
-from ..registry import register
-from .model import QCNet
+from smartpretrain.train.backbones.qcnet.model import QCNet
+from smartpretrain.train.backbones.recipe import Recipe
+from smartpretrain.train.backbones.registry import register
 
 __all__ = ["QCNet"]
 

@@ -21,13 +21,12 @@ import math
 from dataclasses import dataclass
 
 import torch
+from smartpretrain.train.backbones.layers.graph import radius
+from smartpretrain.train.backbones.qcnet.features import QCNetBatch
+from smartpretrain.train.backbones.qcnet.layers import AttentionLayer, FourierEmbedding, mlp_layer
+from smartpretrain.train.backbones.qcnet.relative import ANGLE_COLUMNS, relative_encoding
 from torch import nn
 from torch.nn import functional as F
-
-from ..layers.graph import radius
-from .features import QCNetBatch
-from .layers import AttentionLayer, FourierEmbedding, mlp_layer
-from .relative import ANGLE_COLUMNS, relative_encoding
 
 
 @dataclass

@@ -14,13 +14,23 @@ Agent steps are rows n·H + t of the [N·H, D] state, agent-major throughout (no
 from __future__ import annotations
 
 import torch
+from smartpretrain.train.backbones.layers.graph import radius, radius_graph
+from smartpretrain.train.backbones.qcnet.features import QCNetBatch
+from smartpretrain.train.backbones.qcnet.layers import AttentionLayer, FourierEmbedding
+from smartpretrain.train.backbones.qcnet.polygons import (
+    NUM_INTERSECTION,
+    NUM_POINT_TYPES,
+    NUM_POLYGON_TYPES,
+    NUM_RELATIONS,
+    NUM_SIDES,
+)
+from smartpretrain.train.backbones.qcnet.relative import (
+    AGENT_FEATURE_ANGLES,
+    ANGLE_COLUMNS,
+    angle_between,
+    relative_encoding,
+)
 from torch import nn
-
-from ..layers.graph import radius, radius_graph
-from .features import QCNetBatch
-from .layers import AttentionLayer, FourierEmbedding
-from .polygons import NUM_INTERSECTION, NUM_POINT_TYPES, NUM_POLYGON_TYPES, NUM_RELATIONS, NUM_SIDES
-from .relative import AGENT_FEATURE_ANGLES, ANGLE_COLUMNS, angle_between, relative_encoding
 
 NUM_AGENT_TYPES = 11  # schema AgentType
 

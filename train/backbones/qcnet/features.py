@@ -28,10 +28,9 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 from smartpretrain.schema import Scenario
-
-from ...frames import to_agent_frame
-from ..tensor_fields import TensorFields
-from .polygons import map_polygons
+from smartpretrain.train.backbones.qcnet.polygons import map_polygons
+from smartpretrain.train.backbones.tensor_fields import TensorFields
+from smartpretrain.train.frames import to_agent_frame
 
 AGENT_FIELDS = ("positions", "headings", "velocities", "valid", "step_valid", "agent_type", "origin", "heading",
                 "current_valid", "y", "y_valid")

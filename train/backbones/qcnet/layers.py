@@ -6,9 +6,8 @@ from __future__ import annotations
 import math
 
 import torch
+from smartpretrain.train.backbones.layers.graph import scatter_sum, segment_softmax, take
 from torch import nn
-
-from ..layers.graph import scatter_sum, segment_softmax, take
 
 # Angles within this of ±π are read as -π when angles are embedded as plain numbers (periodic_angles=False, the
 # official embedding): π and -π, the same direction, embed far apart there, exactly opposite directions are

@@ -27,14 +27,13 @@ from dataclasses import dataclass
 
 import torch
 from smartpretrain.schema import Scenario
+from smartpretrain.train.backbones.base import AgentIndex, Backbone, Prediction
+from smartpretrain.train.backbones.layers.init import init_weights
+from smartpretrain.train.backbones.qcnet.decoder import QCNetDecoder, SceneGraph, SSLDecoder, scene_graph
+from smartpretrain.train.backbones.qcnet.encoder import AgentEncoder, MapEncoder
+from smartpretrain.train.backbones.qcnet.features import LABEL_FIELDS, QCNetBatch, QCNetSample, collate, featurize
+from smartpretrain.train.backbones.qcnet.loss import qcnet_loss
 from torch import nn
-
-from ..base import AgentIndex, Backbone, Prediction
-from ..layers.init import init_weights
-from .decoder import QCNetDecoder, SceneGraph, SSLDecoder, scene_graph
-from .encoder import AgentEncoder, MapEncoder
-from .features import LABEL_FIELDS, QCNetBatch, QCNetSample, collate, featurize
-from .loss import qcnet_loss
 
 ENCODER_PREFIXES = ("map_encoder.", "agent_encoder.")
 SSL_DECODER_PREFIX = "ssl_decoder."

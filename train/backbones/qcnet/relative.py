@@ -8,8 +8,7 @@ from __future__ import annotations
 import math
 
 import torch
-
-from ..layers.graph import take
+from smartpretrain.train.backbones.layers.graph import take
 
 
 def wrap_angle(angle: torch.Tensor) -> torch.Tensor:
