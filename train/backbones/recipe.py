@@ -26,6 +26,7 @@ class Recipe:
     warmup_start_lr: float = 0.0
     final_lr: float = 0.0
     final_weight_decay: float | None = None  # None: constant weight decay
+    grad_clip_norm: float | None = None  # clip the gradients' total L2 norm to this; None: no clipping
     source: str = ""  # where the numbers come from
 
 

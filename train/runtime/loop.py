@@ -159,6 +159,7 @@ class LoopSettings:
     name: str  # progress bar label and the config's "command"
     precision: str = "auto"  # runtime/precision.py: auto, fp32, bf16, fp16
     compile: bool = False  # torch.compile the trained module
+    grad_clip_norm: float | None = None  # the recipe's gradient clipping (None: none)
 
     @classmethod
     def of(cls, config: Any, name: str) -> LoopSettings:
@@ -234,14 +235,17 @@ class _Skips:
 
 
 def train_step(objective: Objective, trained: nn.Module, batch: Any, device: torch.device, precision: Precision,
-               optimizer: torch.optim.Optimizer) -> dict[str, torch.Tensor]:
-    """One optimizer step on a batch: move, forward and losses under autocast, backward, optimizer step (through
-    the fp16 gradient scaler). Returns the losses as tensors: no host read here (module docstring)."""
+               optimizer: torch.optim.Optimizer, grad_clip_norm: float | None = None) -> dict[str, torch.Tensor]:
+    """One optimizer step on a batch: move, forward and losses under autocast, backward, gradient clipping when the
+    recipe asks for it, optimizer step (through the fp16 gradient scaler). Returns the losses as tensors: no host
+    read here (module docstring)."""
     moved = objective.move(batch, device)
     with precision.autocast():
         losses = objective.losses(trained, moved)
     optimizer.zero_grad(set_to_none=True)
     precision.backward(losses["loss"])
+    if grad_clip_norm is not None:
+        precision.clip_grad_norm(optimizer, grad_clip_norm)
     precision.step(optimizer)
     return losses
 
@@ -406,7 +410,8 @@ def run_loop(objective: Objective, stream: ShardStream, settings: LoopSettings, 
             model.train()
             torch.manual_seed(step_seed(settings.seed, layout.rank, step + 1))
             decay.apply(step)
-            losses = train_step(objective, trained, item.batch, layout.device, precision, optimizer)
+            losses = train_step(objective, trained, item.batch, layout.device, precision, optimizer,
+                                settings.grad_clip_norm)
             scheduler.step()
             extra = objective.after_step(step + 1, total_steps)
             step += 1

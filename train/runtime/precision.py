@@ -80,6 +80,13 @@ class Precision:
     def backward(self, loss: torch.Tensor) -> None:
         self.scaler.scale(loss).backward()
 
+    def clip_grad_norm(self, optimizer: torch.optim.Optimizer, max_norm: float) -> None:
+        """Clip the optimizer's gradients to a total L2 norm of `max_norm`, measured on the true (unscaled)
+        gradients under fp16; the norm stays on the device (no host read)."""
+        self.scaler.unscale_(optimizer)
+        params = [p for group in optimizer.param_groups for p in group["params"] if p.grad is not None]
+        torch.nn.utils.clip_grad_norm_(params, max_norm)
+
     def step(self, optimizer: torch.optim.Optimizer) -> None:
         """optimizer.step() through the scaler (fp16: skipped when a gradient overflowed), then its update."""
         self.scaler.step(optimizer)

@@ -21,7 +21,7 @@ if TYPE_CHECKING:  # torch-free at import: the CLI reads these classes' defaults
 
 # Options a recipe fills when a run leaves them unset.
 RECIPE_OPTIONS = ("epochs", "lr", "weight_decay", "warmup_epochs", "warmup_start_lr", "final_lr",
-                  "final_weight_decay")
+                  "final_weight_decay", "grad_clip_norm")
 
 Config = TypeVar("Config", bound="RunConfig")
 
@@ -44,6 +44,7 @@ class RunConfig:
     warmup_start_lr: float | None = None
     final_lr: float | None = None
     final_weight_decay: float | None = None  # None: the recipe's (whose None is a constant decay)
+    grad_clip_norm: float | None = None  # None: the recipe's (whose None is no clipping)
     seed: int = 0
     workers: int = 2
     shuffle_buffer: int = 64
