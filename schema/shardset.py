@@ -47,6 +47,16 @@ def split_selection(spec: str) -> tuple[str, str | None]:
     return spec, None
 
 
+def unreadable(where: str, exc: OSError) -> ShardError:
+    """A shard (or its record) that could not be read, as the ShardError a reader skips with `skip_corrupt`: after
+    the retries the reader cannot tell a dead link from a damaged file, and either way the shard is unusable."""
+    text = str(exc)
+    if isinstance(exc, FileNotFoundError):
+        detail = text.removeprefix(f"{where}: ") if isinstance(exc, RemoteError) else ""
+        return ShardError(f"{where}: listed in the manifest but missing" + (f" ({detail})" if detail else ""))
+    return ShardError(text if text.startswith(where) else f"{where}: {text}")
+
+
 @dataclass(frozen=True)
 class RawSample:
     """One stored sample: which set (its manifest's location) and shard (path in the manifest), its key and bytes."""
@@ -204,26 +214,31 @@ class ShardSet:
         where = self.location(shard)
         try:
             data = self.storage.read(where, mapped=not whole_sha256)
-        except RemoteError as exc:
-            raise ShardError(f"{where}: {exc}") from exc
-        except FileNotFoundError as exc:
-            raise ShardError(f"{where}: listed in the manifest but missing") from exc
+        except (RemoteError, FileNotFoundError) as exc:
+            raise unreadable(where, exc) from exc
         if verify:
             verify_shard_bytes(where, data, entry, whole_sha256)
         return data
 
     def record(self, shard: int, verify: bool = True) -> dict | None:
         """The per-shard record, checked against the manifest's `index_sha256` when it has one (a mismatch is an
-        error: the record is what per-member checks trust); None when there is no readable record."""
+        error: the record is what per-member checks trust); None when there is no readable record. A record the
+        network would not deliver after the retries is a ShardError: its shard cannot be read either, and asking
+        again for the whole shard would only spend the retry budget twice."""
         entry = self.entries[shard]
         if not entry.get("index"):
             return None
+        where = self.where(entry["index"])
         try:
-            raw = self.storage.read(self.where(entry["index"]))
+            raw = self.storage.read(where)
+        except RemoteError as exc:
+            if isinstance(exc, FileNotFoundError):
+                return None
+            raise unreadable(where, exc) from exc
         except OSError:
             return None
         if verify:
-            verify_record_bytes(self.where(entry["index"]), raw, entry)
+            verify_record_bytes(where, raw, entry)
         try:
             return json.loads(raw)
         except ValueError:
@@ -302,10 +317,8 @@ class ShardSet:
                 end = members[stop - 1][1] + members[stop - 1][2]
                 try:
                     data = self.storage.read_range(where, base, end - base)
-                except RemoteError as exc:
-                    raise ShardError(f"{where}: {exc}") from exc
-                except FileNotFoundError as exc:
-                    raise ShardError(f"{where}: listed in the manifest but missing") from exc
+                except (RemoteError, FileNotFoundError) as exc:
+                    raise unreadable(where, exc) from exc
                 if len(data) != end - base:
                     raise ShardError(f"{where}: range {base}+{end - base} returned {len(data)} bytes")
                 span = [(key, offset - base, size) for key, offset, size in members[first:stop]]

@@ -9,19 +9,15 @@ from __future__ import annotations
 
 import json
 import mmap
-import time
 from abc import ABC, abstractmethod
-from collections.abc import Callable
-from typing import TypeVar
 
 from smartpretrain.schema.catalog import INDEX_NAME
 from smartpretrain.schema.manifest import ManifestError, check_manifest
 
-T = TypeVar("T")
-
 
 class RemoteError(OSError):
-    """A URL could not be read (after the retries), or its scheme needs a package that is not installed."""
+    """A URL could not be read (after the retries: retry.py), its scheme needs a package that is not installed, or
+    a retry setting is malformed."""
 
 
 class RemoteFileNotFound(RemoteError, FileNotFoundError):
@@ -75,22 +71,3 @@ class Storage(ABC):
         except ValueError as exc:
             raise ManifestError(f"{location}: not JSON ({exc})") from exc
         return check_manifest(manifest, location)
-
-
-def with_retries(url: str, attempt: Callable[[], T], retries: int, backoff: float) -> T:
-    """`attempt()` until it succeeds, at most `retries` more times with exponential backoff: a dropped connection
-    must not end a training run. A RemoteError (a missing file, a missing package) fails at once; other OSErrors
-    are retried and the last one is named."""
-    last: Exception | None = None
-    for tries in range(retries + 1):
-        try:
-            return attempt()
-        except RemoteError:
-            raise
-        except FileNotFoundError as exc:
-            raise RemoteFileNotFound(f"{url}: not found") from exc
-        except (OSError, TimeoutError) as exc:
-            last = exc
-        if tries < retries:
-            time.sleep(backoff * 2**tries)
-    raise RemoteError(f"{url}: failed after {retries + 1} tries: {last}") from last
