@@ -64,7 +64,7 @@ def _filesystem_of(path: Path) -> tuple[str, str] | None:
     except OSError:
         return None
     best: tuple[str, str] | None = None
-    target = str(path)
+    target = os.path.realpath(path)
     for line in lines:
         fields = line.split()
         if len(fields) < 3:
@@ -85,6 +85,9 @@ def describe_os_error(exc: OSError, path: Path | str | None = None, what: str = 
     path = Path(path if path is not None else (exc.filename or "?"))
     prefix = f"{what} {path}" if what else str(path)
     ancestor = _existing_ancestor(path)
+    if exc.errno in (errno.ENOSPC, errno.EDQUOT):  # the file may be there already (rewritten): name its disk
+        folder = ancestor if ancestor.is_dir() else ancestor.parent
+        return f"{prefix}: {full_disk(folder, _filesystem_of(folder), exc.errno == errno.EDQUOT)}"
     if ancestor.exists() and not ancestor.is_dir():
         return f"{prefix}: {ancestor} is a file, not a folder"
     filesystem = _filesystem_of(ancestor)
@@ -94,9 +97,32 @@ def describe_os_error(exc: OSError, path: Path | str | None = None, what: str = 
         return f"{prefix}: {ancestor} is on a read-only file system"
     if exc.errno in (errno.EACCES, errno.EPERM):
         return f"{prefix}: no permission to write in {ancestor}" if writing else f"{prefix}: permission denied"
-    if exc.errno == errno.ENOSPC:
-        return f"{prefix}: no space left on the device holding {ancestor}"
     return f"{prefix}: {exc.strerror or exc}"
+
+
+def full_disk(folder: Path, filesystem: tuple[str, str] | None, quota: bool = False) -> str:
+    """Which filesystem is full, in words: its mount point and type (where /proc/self/mounts says) and what is
+    left on it, so the user knows which disk to clear (the output's, not the current folder's)."""
+    where = (f"the {filesystem[1]} filesystem mounted at {filesystem[0]}" if filesystem
+             else f"the filesystem of {folder}")
+    try:
+        stats = os.statvfs(folder)
+        left = (f" ({_size(stats.f_bavail * stats.f_frsize)} of {_size(stats.f_blocks * stats.f_frsize)} free with "
+                f"the partial file removed)")
+    except OSError:
+        left = ""
+    return f"{'disk quota exceeded' if quota else 'no space left'} on {where}{left}"
+
+
+def _size(count: int) -> str:
+    if count < 1024:
+        return f"{count} B"
+    value = count / 1024
+    for unit in ("KiB", "MiB", "GiB"):
+        if value < 1024:
+            return f"{value:.1f} {unit}"
+        value /= 1024
+    return f"{value:.1f} TiB"
 
 
 def ensure_output_dir(path: Path, what: str = "--out", shown: Path | None = None) -> Path:
@@ -121,7 +147,8 @@ def ensure_output_dir(path: Path, what: str = "--out", shown: Path | None = None
 
 
 def atomic_write(path: Path, data: bytes) -> None:
-    """Write under a temp name in the same folder, fsync, rename: a reader never sees half a file."""
+    """Write under a temp name in the same folder, fsync, rename: a reader never sees half a file. An OSError names
+    `path` (a failed `write` names no file of its own, and a full disk must say which file and disk)."""
     path = Path(path)
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
     try:
@@ -130,6 +157,10 @@ def atomic_write(path: Path, data: bytes) -> None:
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
+    except OSError as exc:
+        if exc.filename is None or Path(exc.filename) == tmp:
+            exc.filename = str(path)
+        raise
     finally:
         if tmp.exists():
             tmp.unlink()
