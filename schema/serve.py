@@ -3,17 +3,24 @@
 Python's http.server ignores Range, serves directory listings and follows `..` only as far as its path cleaning
 goes; readers here need byte ranges (one scenario through the member-offset index), so this server does exactly
 what SERVING.md asks of nginx: GET/HEAD of plain files under one root, single byte ranges (206, Content-Range, 416
-when unsatisfiable), immutable caching for shards and records, revalidation for manifests. `GET /` and
-`/index.json` answer the root index (catalog.py): the root's own `index.json` file where there is one, else one
-made from the tree at each request, so a consumer handed the bare URL can see which sets are there. For
-production use nginx or an object store (SERVING.md).
+when unsatisfiable; a range unit other than `bytes` is ignored, as RFC 9110 says), immutable caching for shards
+and records, revalidation for manifests. `GET /` and `/index.json` answer the root index (catalog.py): the root's
+own `index.json` file where there is one, else one made from the tree at each request, so a consumer handed the
+bare URL can see which sets are there.
+
+Limits (SERVING.md, "Quick local share"): a request target longer than MAX_TARGET_CHARS is answered 414; a
+connection silent for `idle_timeout` seconds (waiting for a request, or for the client to take bytes) is closed, so
+idle and half-open connections do not hold a thread each; a client that goes away mid-answer is one log line (none
+with `quiet`), never a traceback. For production use nginx or an object store (SERVING.md).
 """
 
 from __future__ import annotations
 
+import errno
 import http.server
 import posixpath
 import re
+import sys
 import urllib.parse
 from pathlib import Path
 
@@ -22,7 +29,10 @@ from smartpretrain.schema.catalog import INDEX_NAME, build_index, index_bytes
 CHUNK = 1 << 20
 IMMUTABLE = "public, max-age=31536000, immutable"
 REVALIDATE = "no-cache"
-_RANGE = re.compile(r"^bytes=(\d*)-(\d*)$")
+MAX_TARGET_CHARS = 2048  # shard paths, even versioned ones, are ~100 characters; nginx's default limit is ~8 KiB
+DEFAULT_IDLE_TIMEOUT_S = 60.0
+GONE_CLIENT = (ConnectionError, TimeoutError)  # a client that closed, reset or stopped reading
+_RANGE = re.compile(r"^bytes=(\d*)-(\d*)$", re.I)
 TYPES = {".tar": "application/x-tar", ".json": "application/json", ".jsonl": "application/x-ndjson",
          ".md": "text/markdown; charset=utf-8", ".png": "image/png"}
 
@@ -32,6 +42,11 @@ def cache_control(name: str) -> str:
     if name.endswith(".tar") or re.fullmatch(r"shard-\d+\.json", name):
         return IMMUTABLE
     return REVALIDATE
+
+
+def range_unit(header: str) -> str:
+    """The unit of a Range header (`bytes=0-9` -> `bytes`), lower-cased (units are case-insensitive)."""
+    return header.partition("=")[0].strip().lower()
 
 
 def parse_range(header: str, size: int) -> tuple[int, int] | None:
@@ -52,6 +67,10 @@ def parse_range(header: str, size: int) -> tuple[int, int] | None:
     return start, end
 
 
+class TargetTooLong(Exception):
+    """A request path the filesystem cannot name (answered 414)."""
+
+
 class ShardRequestHandler(http.server.BaseHTTPRequestHandler):
     """GET/HEAD of files under `root`; no listings, nothing outside the root (symlinks included)."""
 
@@ -64,6 +83,16 @@ class ShardRequestHandler(http.server.BaseHTTPRequestHandler):
         if not self.quiet:
             super().log_message(format, *args)
 
+    def handle_one_request(self) -> None:
+        """One request; a client that goes away (or stops reading for `timeout` seconds) ends its connection with
+        one log line instead of a traceback."""
+        try:
+            super().handle_one_request()
+        except GONE_CLIENT as exc:
+            self.close_connection = True
+            self.log_message("client gone during %r: %s", getattr(self, "requestline", ""),
+                             getattr(exc, "strerror", None) or type(exc).__name__)
+
     def _resolve(self) -> Path | None:
         path = urllib.parse.unquote(urllib.parse.urlsplit(self.path).path)
         if path == "/":
@@ -73,11 +102,16 @@ class ShardRequestHandler(http.server.BaseHTTPRequestHandler):
         parts = [p for p in posixpath.normpath("/" + path).split("/") if p]
         if any(p in ("..", ".") or p.startswith(".") for p in parts):
             return None  # also hides temp files (".shard-000000.tar.tmp-…") of a writer in progress
-        candidate = (self.root.joinpath(*parts)).resolve()
-        root = self.root.resolve()
-        if candidate != root and root not in candidate.parents:
+        try:
+            candidate = (self.root.joinpath(*parts)).resolve()
+            root = self.root.resolve()
+            if candidate != root and root not in candidate.parents:
+                return None
+            return candidate if candidate.is_file() else None
+        except OSError as exc:  # a name the filesystem cannot hold (ENAMETOOLONG), a loop of symlinks, ...
+            if exc.errno == errno.ENAMETOOLONG:
+                raise TargetTooLong from exc
             return None
-        return candidate if candidate.is_file() else None
 
     def _error(self, code: int, extra: dict[str, str] | None = None) -> None:
         body = f"{code} {http.HTTPStatus(code).phrase}\n".encode()
@@ -112,15 +146,21 @@ class ShardRequestHandler(http.server.BaseHTTPRequestHandler):
             self.wfile.write(body)
 
     def _serve(self, send_body: bool) -> None:
+        if len(self.path) > MAX_TARGET_CHARS:
+            self.close_connection = True
+            return self._error(414)
         if self._index_request():
             return self._send_generated_index(send_body)
-        path = self._resolve()
+        try:
+            path = self._resolve()
+        except TargetTooLong:
+            return self._error(414)
         if path is None:
             return self._error(404)
         size = path.stat().st_size
         start, end, status = 0, size - 1, 200
         header = self.headers.get("Range")
-        if header and "," not in header:
+        if header and "," not in header and range_unit(header) == "bytes":  # other units: ignored (RFC 9110)
             span = parse_range(header, size)
             if span is None:
                 return self._error(416, {"Content-Range": f"bytes */{size}", "Accept-Ranges": "bytes"})
@@ -148,15 +188,35 @@ class ShardRequestHandler(http.server.BaseHTTPRequestHandler):
                 left -= len(chunk)
 
 
-def make_server(root: Path, host: str = "127.0.0.1", port: int = 0, quiet: bool = True
-                ) -> http.server.ThreadingHTTPServer:
-    """A bound, not yet serving, server for `root` (port 0: any free port; see `server_address`)."""
+class ShardServer(http.server.ThreadingHTTPServer):
+    """One thread per connection; a connection error that escapes a handler is one line, not a traceback."""
+
+    daemon_threads = True
+    quiet = True
+    request_queue_size = 128  # socketserver's 5 turns a burst of clients into refused or stalled connections
+
+    def handle_error(self, request: object, client_address: tuple) -> None:
+        exc = sys.exc_info()[1]
+        if isinstance(exc, GONE_CLIENT):
+            if not self.quiet:
+                sys.stderr.write(f"{client_address[0]}:{client_address[1]}: client gone ({exc})\n")
+            return
+        super().handle_error(request, client_address)  # a bug of this server: its traceback
+
+
+def make_server(root: Path, host: str = "127.0.0.1", port: int = 0, quiet: bool = True,
+                idle_timeout: float = DEFAULT_IDLE_TIMEOUT_S) -> http.server.ThreadingHTTPServer:
+    """A bound, not yet serving, server for `root` (port 0: any free port; see `server_address`); a connection
+    silent for `idle_timeout` seconds is closed."""
     root = Path(root)
     if not root.is_dir():
         raise NotADirectoryError(f"{root}: not a folder")
-    handler = type("BoundShardHandler", (ShardRequestHandler,), {"root": root, "quiet": quiet})
-    server = http.server.ThreadingHTTPServer((host, port), handler)
-    server.daemon_threads = True
+    if not idle_timeout > 0:
+        raise ValueError(f"idle timeout must be > 0 seconds, got {idle_timeout}")
+    handler = type("BoundShardHandler", (ShardRequestHandler,), {"root": root, "quiet": quiet,
+                                                                 "timeout": float(idle_timeout)})
+    server = ShardServer((host, port), handler)
+    server.quiet = quiet
     return server
 
 
