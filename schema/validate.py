@@ -19,6 +19,7 @@ from smartpretrain.schema.enums import (
     TrackCategory,
     TurnDirection,
 )
+from smartpretrain.schema.limits import MAX_ABS_COORDINATE_M
 from smartpretrain.schema.manifest import MANIFEST_NAME, SKIPPED_NAME
 from smartpretrain.schema.scenario import ARRAY_FIELDS, PROVENANCE_FIELDS, SCHEMA_VERSION, Scenario
 from smartpretrain.schema.versioning import SchemaVersionError, check_compatible
@@ -172,6 +173,32 @@ def _check_map(s: Scenario, problems: list[str]) -> None:
             problems.append(f"{name} has polyline indices outside [0, {num_polylines})")
 
 
+def _beyond_bound(name: str, values: np.ndarray, where: list[str], problems: list[str],
+                  track_ids: list[str] | None = None) -> None:
+    """A problem naming the farthest finite coordinate of `values` ([..., 3]) beyond the bound, and where it is
+    (`where`: what each leading index means; an agent also by its track id); non-finite values are reported
+    elsewhere."""
+    magnitude = np.where(np.isfinite(values), np.abs(values.astype(np.float64)), 0.0)
+    if not values.size or magnitude.max() <= MAX_ABS_COORDINATE_M:
+        return
+    at = np.unravel_index(int(np.argmax(magnitude)), magnitude.shape)
+    count = int((magnitude > MAX_ABS_COORDINATE_M).any(axis=-1).sum())
+    place = ", ".join(f"{label} {int(i)}" for label, i in zip(where, at[:-1]))
+    if track_ids is not None:
+        place += f" (track {track_ids[int(at[0])]!r})"
+    problems.append(f"{name} {'xyz'[at[-1]]} = {float(values[at]):.6g} m at {place} is beyond the bound of "
+                    f"{MAX_ABS_COORDINATE_M:g} m from the origin ({count} such point(s); SCHEMA.md, Bounds)")
+
+
+def _check_bounds(s: Scenario, problems: list[str]) -> None:
+    """Every stored position (on observed steps) and map point within MAX_ABS_COORDINATE_M of the origin: farther
+    is a broken source row (limits.py), and one such value turns a pre-training run NaN."""
+    _beyond_bound("position", np.where(s.valid[..., None], s.position, 0), ["agent", "step"], problems,
+                  list(s.track_id))
+    _beyond_bound("map_points", s.map_points, ["point"], problems)
+    _beyond_bound("signal_stop_point", s.signal_stop_point, ["signal"], problems)
+
+
 def _check_enums(s: Scenario, problems: list[str]) -> None:
     for name, (enum, top) in _ENUM_LIMITS.items():  # every enum is 0..top without gaps: a max check suffices
         value = getattr(s, name)
@@ -180,12 +207,14 @@ def _check_enums(s: Scenario, problems: list[str]) -> None:
 
 
 def validate(scenario: Scenario) -> None:
-    """Raise ValidationError listing every broken invariant (shapes, dtypes, masks, enums, map geometry)."""
+    """Raise ValidationError listing every broken invariant (shapes, dtypes, masks, enums, map geometry, coordinate
+    bounds)."""
     problems: list[str] = []
     _check_metadata(scenario, problems)
     if _check_shapes(scenario, problems) and not problems:
         _check_agents(scenario, problems)
         _check_map(scenario, problems)
+        _check_bounds(scenario, problems)
         _check_enums(scenario, problems)
     if problems:
         raise ValidationError(scenario.scenario_id, problems)

@@ -154,3 +154,28 @@ def test_enum_table_in_schema_doc_matches_the_code():
         assert row, f"{enum.__name__} missing from SCHEMA.md"
         documented = [tuple(item.strip().split(" ", 1)) for item in row.group(1).split(",")]
         assert documented == [(str(int(m)), m.name) for m in enum], enum.__name__
+
+
+def test_the_bounds_paragraph_states_the_bound_the_code_checks():
+    """SCHEMA.md's Bounds paragraph gives the number in limits.py and names every array validate() bounds; and
+    validate() draws the line exactly there (independent of the prose: the number is read from the doc)."""
+    from smartpretrain.schema import ValidationError, validate
+    from smartpretrain.schema.limits import MAX_ABS_COORDINATE_M
+    from synthetic_shards import synthetic_scenario
+
+    paragraph = re.search(r"^\*\*Bounds\.\*\* (.*?)\n\n", SCHEMA_MD.read_text(), re.S | re.M)
+    assert paragraph, "SCHEMA.md has no Bounds paragraph"
+    text = " ".join(paragraph.group(1).split())
+    documented = float(re.search(r"`MAX_ABS_COORDINATE_M` = (\d+) m", text).group(1))
+    assert documented == MAX_ABS_COORDINATE_M
+    for array in ("`position`", "`map_points`", "`signal_stop_point`"):
+        assert array in text, array
+    for value, passes in ((documented, True), (np.nextafter(np.float32(documented), np.float32(np.inf)), False),
+                          (-documented * 1.01, False)):
+        scenario = synthetic_scenario(2)
+        scenario.position[0, 0, 1] = value
+        if passes:
+            validate(scenario)
+        else:
+            with pytest.raises(ValidationError, match=r"position y = .* m at agent 0, step 0"):
+                validate(scenario)
