@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import http.client
 import sys
+from collections.abc import Callable
 from typing import Any
 
 from smartpretrain.schema.catalog import INDEX_NAME
@@ -68,7 +69,7 @@ class FsspecStorage(Storage):
     def read_range(self, location: str, offset: int, size: int) -> bytes:
         return self._retried(location, lambda fs: fs.cat_file(location, start=offset, end=offset + size))
 
-    def _retried(self, location: str, read: Any) -> bytes:
+    def _retried(self, location: str, read: Callable[[Any], bytes]) -> bytes:
         fs = filesystem(location, self.timeout)  # outside the retries: a missing package is not a passing fault
 
         def attempt() -> bytes:

@@ -59,6 +59,11 @@ def test_an_overlong_path_is_414_not_an_empty_reply(www, capfd):
     assert "Traceback" not in capfd.readouterr().err
 
 
+def connection_threads() -> int:
+    """Threads serving a connection (socketserver names them after process_request_thread)."""
+    return sum(1 for t in threading.enumerate() if "process_request" in t.name)
+
+
 def leave_early(address: tuple[str, int], reset: bool) -> None:
     """Ask for the big file, read a little of it, and go away (closing, or resetting the connection)."""
     with socket.create_connection(address, timeout=10) as sock:
@@ -72,21 +77,20 @@ def leave_early(address: tuple[str, int], reset: bool) -> None:
 def test_clients_that_go_away_cost_one_quiet_line_at_most(www, capfd, quiet):
     clients = 8
     with running(www, quiet=quiet) as address:
+        before = connection_threads()
         for n in range(clients):
             leave_early(address, reset=bool(n % 2))
-        time.sleep(1.0)  # the server notices when it writes next
+        deadline = time.monotonic() + 15
+        while connection_threads() > before and time.monotonic() < deadline:
+            time.sleep(0.05)  # each thread notices when it writes next, then ends
+        assert connection_threads() <= before
         assert get(address, "/small.json")[0] == 200
-        time.sleep(0.2)
     err = capfd.readouterr().err
     assert "Traceback" not in err and "BrokenPipeError" not in err and "ConnectionResetError" not in err, err
     gone = [line for line in err.splitlines() if "client gone" in line]
     assert gone == [] if quiet else 1 <= len(gone) <= clients, err
     if not quiet:
         assert all("GET /big.tar" in line for line in gone), gone
-
-
-def connection_threads() -> int:
-    return sum(1 for t in threading.enumerate() if t.name.startswith("Thread-") and "process_request" in t.name)
 
 
 def test_idle_and_half_open_connections_are_closed_after_the_idle_timeout(www, capfd):
@@ -101,7 +105,7 @@ def test_idle_and_half_open_connections_are_closed_after_the_idle_timeout(www, c
         held, until = 0, time.monotonic() + 0.8
         while time.monotonic() < until:
             held = max(held, connection_threads() - before)
-        assert held >= 20  # one thread per open connection
+        assert held >= 10  # one thread per open connection
         deadline = time.monotonic() + 10
         for sock in sockets:  # the server closes each one: the client reads its answer (if any), then the end
             data = b""

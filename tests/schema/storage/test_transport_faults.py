@@ -89,7 +89,7 @@ def test_an_unreachable_record_spends_the_budget_once_not_per_fallback(root, bud
         started = time.monotonic()
         with pytest.raises(ShardError, match=r"a/shard-000000\.json: the connection was reset; gave up after"):
             shard_set.load_span(0, 0, 1)
-        assert time.monotonic() - started < 1.9
+        assert time.monotonic() - started < 2.5  # one budget (1 s) and its last try, not three budgets
 
 
 def run_with_deadline(work, seconds: float):
