@@ -175,82 +175,112 @@ def resample_polylines(points: np.ndarray, offsets: np.ndarray, spacing: float,
     """
     points = np.asarray(points, dtype=np.float64)
     offsets = np.asarray(offsets, dtype=np.int64)
-    num_lines = len(offsets) - 1
-    if num_lines < 1:
+    if len(offsets) - 1 < 1:
         return np.zeros((0, 3)), np.zeros(1, dtype=np.int64)
-    line_counts = np.diff(offsets)
     seg, seg_len = _steps(points)
     breaks = _corners(seg, seg_len, spacing, tolerance)
     breaks[offsets[:-1]] = True
     breaks[offsets[1:] - 1] = True
+    starts, ends = _first_pieces(breaks, offsets)
+    passes = _ResamplePasses(points, seg, seg_len, breaks, offsets, spacing, tolerance)
+    passes.run(starts, ends)
+    return passes.joined(offsets)
+
+
+def _first_pieces(breaks: np.ndarray, offsets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(start, end) source vertex of every piece between consecutive break points of one polyline, in source
+    order; a one-point polyline is one piece of one point."""
     b = np.flatnonzero(breaks)
     line_of_b = np.searchsorted(offsets, b, side="right") - 1  # the (non-empty) polyline of each break
     same = line_of_b[:-1] == line_of_b[1:]
-    single = offsets[:-1][line_counts == 1]
+    single = offsets[:-1][np.diff(offsets) == 1]
     starts = np.concatenate([b[:-1][same], single])
     ends = np.concatenate([b[1:][same], single])
     order = np.argsort(starts, kind="stable")
-    starts, ends = starts[order], ends[order]
-    scale = float(np.maximum(points.max(), -points.min())) if len(points) else 0.0  # NaN if any point is NaN
-    in_place = bool(len(points)) and np.isfinite(scale) and bool((line_counts > 0).all())
-    if in_place:  # the first pass's arc: steps between polylines are not segments
-        seg_len[offsets[1:-1] - 1] = 0.0
-    # Per pass its output; per finished piece its source start, output point count and place in those outputs.
-    outputs: list[np.ndarray] = []
-    done_starts: list[np.ndarray] = []
-    done_counts: list[np.ndarray] = []
-    done_at: list[np.ndarray] = []
-    stored = 0
-    while len(starts):
-        if in_place:
-            pts, pseg, plen, index, p_starts, p_ends = points, seg, seg_len, None, starts, ends
-        else:
-            counts = ends - starts + 1
-            index = _ranges(starts, ends)
-            piece_offsets = np.concatenate([[0], np.cumsum(counts)])
-            pts = np.take(points, index, axis=0)
-            pseg, plen = _steps(pts)
-            plen[piece_offsets[1:-1] - 1] = 0.0  # steps between pieces are not segments
-            p_starts, p_ends = piece_offsets[:-1], piece_offsets[1:] - 1
-        in_place = False
-        arc = _arc(plen)
-        out, out_offsets, start_arc, step, pieces = _resample_pieces(pts, pseg, plen, arc, p_starts, p_ends, spacing)
-        far_vertex, far_piece = _far_vertices(pts, arc, p_starts, p_ends, start_arc, step, pieces, out, out_offsets,
-                                              tolerance, scale)
-        outputs.append(out)
-        if not len(far_vertex):  # every piece done (the common case: in the first pass)
-            done_starts.append(starts)
-            done_counts.append(pieces + 1)
-            done_at.append(out_offsets[:-1] + stored)
-            break
-        if index is not None:
-            far_vertex = index[far_vertex]
-        redo = np.zeros(len(starts), dtype=bool)
-        redo[far_piece] = True
-        keep = ~redo
-        done_starts.append(starts[keep])
-        done_counts.append(pieces[keep] + 1)
-        done_at.append(out_offsets[:-1][keep] + stored)
-        stored += len(out)
-        breaks[far_vertex] = True
-        # Split the pieces to redo at their break points (the new ones included).
-        redo_index = _ranges(starts[redo], ends[redo])
-        redo_piece = np.repeat(np.arange(int(redo.sum())), (ends - starts + 1)[redo])
-        cut = np.flatnonzero(breaks[redo_index])
+    return starts[order], ends[order]
+
+
+class _ResamplePasses:
+    """The passes of `resample_polylines`: each resamples its pieces, keeps those whose source vertices all stay
+    within the tolerance and splits the others at their farthest vertices for the next pass."""
+
+    def __init__(self, points: np.ndarray, seg: np.ndarray, seg_len: np.ndarray, breaks: np.ndarray,
+                 offsets: np.ndarray, spacing: float, tolerance: float) -> None:
+        self.points, self.seg, self.seg_len, self.breaks = points, seg, seg_len, breaks
+        self.spacing, self.tolerance = spacing, tolerance
+        # The largest |coordinate| (NaN if any point is NaN), which scales the tolerance test's rounding.
+        self.scale = float(np.maximum(points.max(), -points.min())) if len(points) else 0.0
+        self.in_place = bool(len(points)) and np.isfinite(self.scale) and bool((np.diff(offsets) > 0).all())
+        if self.in_place:  # the first pass's arc: steps between polylines are not segments
+            seg_len[offsets[1:-1] - 1] = 0.0
+        # Per pass its output; per finished piece its source start, output point count and place in those outputs.
+        self.outputs: list[np.ndarray] = []
+        self.done_starts: list[np.ndarray] = []
+        self.done_counts: list[np.ndarray] = []
+        self.done_at: list[np.ndarray] = []
+        self.stored = 0
+
+    def _pass_input(self, starts: np.ndarray, ends: np.ndarray) -> tuple:
+        """(points, steps, step lengths, source index or None, piece starts, piece ends) of one pass."""
+        if self.in_place:
+            return self.points, self.seg, self.seg_len, None, starts, ends
+        counts = ends - starts + 1
+        index = _ranges(starts, ends)
+        piece_offsets = np.concatenate([[0], np.cumsum(counts)])
+        pts = np.take(self.points, index, axis=0)
+        pseg, plen = _steps(pts)
+        plen[piece_offsets[1:-1] - 1] = 0.0  # steps between pieces are not segments
+        return pts, pseg, plen, index, piece_offsets[:-1], piece_offsets[1:] - 1
+
+    def run(self, starts: np.ndarray, ends: np.ndarray) -> None:
+        while len(starts):
+            pts, pseg, plen, index, p_starts, p_ends = self._pass_input(starts, ends)
+            self.in_place = False
+            arc = _arc(plen)
+            out, out_offsets, start_arc, step, pieces = _resample_pieces(pts, pseg, plen, arc, p_starts, p_ends,
+                                                                         self.spacing)
+            far_vertex, far_piece = _far_vertices(pts, arc, p_starts, p_ends, start_arc, step, pieces, out,
+                                                  out_offsets, self.tolerance, self.scale)
+            self.outputs.append(out)
+            if not len(far_vertex):  # every piece done (the common case: in the first pass)
+                self.done_starts.append(starts)
+                self.done_counts.append(pieces + 1)
+                self.done_at.append(out_offsets[:-1] + self.stored)
+                return
+            if index is not None:
+                far_vertex = index[far_vertex]
+            redo = np.zeros(len(starts), dtype=bool)
+            redo[far_piece] = True
+            keep = ~redo
+            self.done_starts.append(starts[keep])
+            self.done_counts.append(pieces[keep] + 1)
+            self.done_at.append(out_offsets[:-1][keep] + self.stored)
+            self.stored += len(out)
+            self.breaks[far_vertex] = True
+            starts, ends = self._split(starts[redo], ends[redo])
+
+    def _split(self, starts: np.ndarray, ends: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The pieces to redo, split at their break points (the new ones included)."""
+        redo_index = _ranges(starts, ends)
+        redo_piece = np.repeat(np.arange(len(starts)), ends - starts + 1)
+        cut = np.flatnonzero(self.breaks[redo_index])
         same = redo_piece[cut[:-1]] == redo_piece[cut[1:]]
-        starts, ends = redo_index[cut[:-1]][same], redo_index[cut[1:]][same]
-    starts = np.concatenate(done_starts)
-    counts = np.concatenate(done_counts)
-    at = np.concatenate(done_at)
-    stored_points = outputs[0] if len(outputs) == 1 else np.concatenate(outputs)
-    if len(outputs) > 1:  # pieces redone in later passes: put every piece back in source order
-        order = np.argsort(starts, kind="stable")
-        starts, counts, at = starts[order], counts[order], at[order]
-    # Join the pieces of each polyline: a piece that does not start its polyline repeats its predecessor's end.
-    line_of_start = np.searchsorted(offsets, starts, side="right") - 1
-    starts_line = offsets[line_of_start] == starts
-    per_line = np.bincount(line_of_start, weights=counts - (~starts_line), minlength=num_lines)
-    new_offsets = np.concatenate([[0], np.cumsum(per_line.astype(np.int64))])
-    if len(outputs) == 1 and starts_line.all():  # one pass, one piece per polyline: the output as it is
-        return stored_points, new_offsets
-    return np.take(stored_points, _ranges(at + ~starts_line, at + counts - 1), axis=0), new_offsets
+        return redo_index[cut[:-1]][same], redo_index[cut[1:]][same]
+
+    def joined(self, offsets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(points, offsets) of every polyline: its pieces in source order, joined where one ends and the next
+        starts (a piece that does not start its polyline repeats its predecessor's end)."""
+        starts = np.concatenate(self.done_starts)
+        counts = np.concatenate(self.done_counts)
+        at = np.concatenate(self.done_at)
+        stored_points = self.outputs[0] if len(self.outputs) == 1 else np.concatenate(self.outputs)
+        if len(self.outputs) > 1:  # pieces redone in later passes: put every piece back in source order
+            order = np.argsort(starts, kind="stable")
+            starts, counts, at = starts[order], counts[order], at[order]
+        line_of_start = np.searchsorted(offsets, starts, side="right") - 1
+        starts_line = offsets[line_of_start] == starts
+        per_line = np.bincount(line_of_start, weights=counts - (~starts_line), minlength=len(offsets) - 1)
+        new_offsets = np.concatenate([[0], np.cumsum(per_line.astype(np.int64))])
+        if len(self.outputs) == 1 and starts_line.all():  # one pass, one piece per polyline: the output as it is
+            return stored_points, new_offsets
+        return np.take(stored_points, _ranges(at + ~starts_line, at + counts - 1), axis=0), new_offsets

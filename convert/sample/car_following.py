@@ -20,110 +20,143 @@ def run_idm(
     "nobody" slot at index N (far ahead) that agents without a leader point to.
     """
     n = len(movers)
-    routes = [net.routes[m.route] for m in movers]
-
-    def col(values: list[float], pad: float) -> np.ndarray:
-        return np.array([*values, pad], dtype=np.float64)
-
-    s = col([m.s for m in movers], 1.0e9)
-    v = col([m.v for m in movers], 0.0)
-    half_len = col([0.5 * m.size[0] for m in movers], 0.0)
-    v0 = col([m.v0 for m in movers], 1.0)
-    a_max = col([m.a_max for m in movers], 1.0)
-    th = col([m.headway for m in movers], 1.0)
-    sqrt_ab = 2.0 * np.sqrt(a_max * col([m.b for m in movers], 1.0))
-    s_stop = col([r.s_stop for r in routes], -np.inf)
-    s_exit = col([r.s_exit for r in routes], -np.inf)
-    s_conflict = 0.5 * (s_stop + s_exit)  # oncoming traffic has passed a left turner's path about mid-junction
-    vt2 = col([r.v_turn for r in routes], np.inf) ** 2
-    s_cap = col([r.path.length - 0.5 if m.role else np.inf for m, r in zip(movers, routes, strict=True)], np.inf)
-    s_end = col([r.path.length - 0.5 for r in routes], np.inf)
-    spawn = np.array([m.spawn for m in movers] + [0])
-    group = np.array([m.group for m in movers] + [-1])
-    forced = np.array([m.role != "" for m in movers] + [False])
-    arm = np.array([r.arm for r in routes] + [-1])
-    n_arms = lights.shape[1]
-    through = (arm >= 0) & np.array([r.turn != "LEFT" for r in routes] + [False])
-    yield_arm = np.array([r.yield_arm if r.yield_arm >= 0 else n_arms for r in routes] + [n_arms])
-    gives_way = yield_arm < n_arms
-    lc_group = np.array([m.lc_group for m in movers] + [-1])
-    lc_from = col([m.lc_from if m.lc_group >= 0 else np.inf for m in movers], np.inf)
-    lc_to = np.array([m.lc_to for m in movers] + [np.inf])
-    switch = np.full(n, np.inf)
-    # Per-step signal facts for each agent: must it consider stopping, and with which braking budget (v^2/div).
-    state = lights[:, np.maximum(arm, 0)]
-    must_stop = (arm >= 0)[None, :] & (state != GREEN)
-    brake_div = np.where(state == YELLOW, 6.0, 12.0)  # yellow: stop if 3 m/s^2 suffices; red: up to 6 m/s^2
-
-    stop_front = s_stop - half_len  # s at which the front bumper reaches the stop line
-    onc_lo = s_stop - 3.0  # oncoming traffic counts from 3 m + 2 s before its stop line ...
-    s_end_free = np.where(forced, np.inf, s_end)  # ... agents leave at the end of their route, ego/focal never
-    any_left = bool(gives_way.any())
-    active = spawn == 0
-    active[n] = False
-    waiting = sorted((int(spawn[i]), i) for i in range(n) if spawn[i] > 0)  # pending arrivals, by time
-    lc_left = int((lc_group >= 0).sum())
+    followers = _Followers(movers, net, lights)
     out_s = np.empty((num_steps, n + 1))
     out_a = np.empty((num_steps, n + 1), dtype=bool)
-    lead = np.full(n + 1, n)
-    hl_pair = half_len[lead] + half_len
-    act_through = active & through
-    changed = True
     for t in range(num_steps):
-        if waiting and waiting[0][0] <= t:  # enter at the far end only when the lane there is clear
-            still: list[tuple[int, int]] = []
-            for k, (due, i) in enumerate(waiting):
-                if due > t:
-                    still += waiting[k:]
-                    break
-                same = active & (group == group[i])
-                if not same.any() or s[same].min() > 2.0 * half_len[i] + 8.0:
-                    active[i], s[i], changed = True, 0.0, True
-                else:
-                    still.append((due, i))
-            waiting = still
-        out_s[t], out_a[t] = s, active
+        followers.arrive(t)
+        out_s[t], out_a[t] = followers.s, followers.active
         if t == num_steps - 1:
             break
-        if lc_left:
-            for i in np.flatnonzero(s >= lc_from):  # lane changes: merge into an acceptable gap
-                others = active & (group == lc_group[i])
-                ahead, behind = s[others] - s[i], s[i] - s[others]
-                room_ahead = ahead[ahead >= 0].min(initial=np.inf) - 2.0 * half_len[i]
-                room_behind = behind[behind > 0].min(initial=np.inf) - 2.0 * half_len[i]
-                if (room_ahead > 4.0 + 0.5 * v[i] and room_behind > 6.0 + v[i]) or s[i] >= lc_to[i]:
-                    group[i], lc_from[i], switch[i], changed = lc_group[i], np.inf, s[i], True
-                    lc_left -= 1
-        if changed:
-            idx = np.flatnonzero(active)
-            order = idx[np.lexsort((s[idx], group[idx]))]
-            lead.fill(n)
-            same = group[order[:-1]] == group[order[1:]]
-            lead[order[:-1][same]] = order[1:][same]
-            hl_pair = half_len[lead] + half_len
-            act_through = active & through
-            changed = False
-        gap = s[lead] - s - hl_pair
-        v_lead = v[lead]
-        d_stop = stop_front - s
-        halt = must_stop[t]
-        if any_left:  # unprotected left turns wait while oncoming traffic is close to or in the junction
-            oncoming = act_through & (((s > onc_lo - 2.0 * v) & (v > 0.5)) | (s > s_stop)) & (s < s_conflict)
-            busy = np.bincount(arm[oncoming], minlength=n_arms + 1) > 0
-            busy[n_arms] = False
-            halt = halt | (gives_way & busy[yield_arm])
-        stop = halt & (d_stop > -0.5) & (d_stop < gap) & (d_stop * brake_div[t] > v * v)
+        followers.change_lanes()
+        followers.step(t, dt)
+    return out_s[:, :n], out_a[:, :n], followers.switch
+
+
+def _col(values: list[float], pad: float) -> np.ndarray:
+    return np.array([*values, pad], dtype=np.float64)
+
+
+class _Followers:
+    """The state of every lane follower (one column each, plus the "nobody" slot) and one IDM step of them."""
+
+    def __init__(self, movers: list[Mover], net: RoadNetwork, lights: np.ndarray) -> None:
+        n = self.n = len(movers)
+        routes = [net.routes[m.route] for m in movers]
+        self.s = _col([m.s for m in movers], 1.0e9)
+        self.v = _col([m.v for m in movers], 0.0)
+        self.half_len = _col([0.5 * m.size[0] for m in movers], 0.0)
+        self.v0 = _col([m.v0 for m in movers], 1.0)
+        self.a_max = _col([m.a_max for m in movers], 1.0)
+        self.th = _col([m.headway for m in movers], 1.0)
+        self.sqrt_ab = 2.0 * np.sqrt(self.a_max * _col([m.b for m in movers], 1.0))
+        self.s_stop = _col([r.s_stop for r in routes], -np.inf)
+        self.s_exit = _col([r.s_exit for r in routes], -np.inf)
+        self.s_conflict = 0.5 * (self.s_stop + self.s_exit)  # oncoming traffic has passed a left turner's path
+        self.vt2 = _col([r.v_turn for r in routes], np.inf) ** 2
+        self.s_cap = _col([r.path.length - 0.5 if m.role else np.inf for m, r in zip(movers, routes, strict=True)],
+                          np.inf)
+        s_end = _col([r.path.length - 0.5 for r in routes], np.inf)
+        spawn = np.array([m.spawn for m in movers] + [0])
+        self.group = np.array([m.group for m in movers] + [-1])
+        forced = np.array([m.role != "" for m in movers] + [False])
+        self.arm = np.array([r.arm for r in routes] + [-1])
+        self.n_arms = n_arms = lights.shape[1]
+        self.through = (self.arm >= 0) & np.array([r.turn != "LEFT" for r in routes] + [False])
+        self.yield_arm = np.array([r.yield_arm if r.yield_arm >= 0 else n_arms for r in routes] + [n_arms])
+        self.gives_way = self.yield_arm < n_arms
+        self.lc_group = np.array([m.lc_group for m in movers] + [-1])
+        self.lc_from = _col([m.lc_from if m.lc_group >= 0 else np.inf for m in movers], np.inf)
+        self.lc_to = np.array([m.lc_to for m in movers] + [np.inf])
+        self.switch = np.full(n, np.inf)
+        # Per-step signal facts for each agent: must it consider stopping, with which braking budget (v^2/div).
+        state = lights[:, np.maximum(self.arm, 0)]
+        self.must_stop = (self.arm >= 0)[None, :] & (state != GREEN)
+        self.brake_div = np.where(state == YELLOW, 6.0, 12.0)  # yellow: stop if 3 m/s^2 suffices; red: 6 m/s^2
+        self.stop_front = self.s_stop - self.half_len  # s at which the front bumper reaches the stop line
+        self.onc_lo = self.s_stop - 3.0  # oncoming traffic counts from 3 m + 2 s before its stop line ...
+        self.s_end_free = np.where(forced, np.inf, s_end)  # ... agents leave at their route's end, ego/focal never
+        self.any_left = bool(self.gives_way.any())
+        self.active = spawn == 0
+        self.active[n] = False
+        self.waiting = sorted((int(spawn[i]), i) for i in range(n) if spawn[i] > 0)  # pending arrivals, by time
+        self.lc_left = int((self.lc_group >= 0).sum())
+        self.lead = np.full(n + 1, n)
+        self.hl_pair = self.half_len[self.lead] + self.half_len
+        self.act_through = self.active & self.through
+        self.changed = True
+
+    def arrive(self, t: int) -> None:
+        """Agents due by step t enter at the far end, but only when the lane there is clear."""
+        if not (self.waiting and self.waiting[0][0] <= t):
+            return
+        still: list[tuple[int, int]] = []
+        for k, (due, i) in enumerate(self.waiting):
+            if due > t:
+                still += self.waiting[k:]
+                break
+            same = self.active & (self.group == self.group[i])
+            if not same.any() or self.s[same].min() > 2.0 * self.half_len[i] + 8.0:
+                self.active[i], self.s[i], self.changed = True, 0.0, True
+            else:
+                still.append((due, i))
+        self.waiting = still
+
+    def change_lanes(self) -> None:
+        """Lane changers past their start merge into an acceptable gap (or where they must)."""
+        if not self.lc_left:
+            return
+        s, v, half_len = self.s, self.v, self.half_len
+        for i in np.flatnonzero(s >= self.lc_from):
+            others = self.active & (self.group == self.lc_group[i])
+            ahead, behind = s[others] - s[i], s[i] - s[others]
+            room_ahead = ahead[ahead >= 0].min(initial=np.inf) - 2.0 * half_len[i]
+            room_behind = behind[behind > 0].min(initial=np.inf) - 2.0 * half_len[i]
+            if (room_ahead > 4.0 + 0.5 * v[i] and room_behind > 6.0 + v[i]) or s[i] >= self.lc_to[i]:
+                self.group[i], self.lc_from[i], self.switch[i], self.changed = self.lc_group[i], np.inf, s[i], True
+                self.lc_left -= 1
+
+    def _find_leaders(self) -> None:
+        idx = np.flatnonzero(self.active)
+        order = idx[np.lexsort((self.s[idx], self.group[idx]))]
+        self.lead.fill(self.n)
+        same = self.group[order[:-1]] == self.group[order[1:]]
+        self.lead[order[:-1][same]] = order[1:][same]
+        self.hl_pair = self.half_len[self.lead] + self.half_len
+        self.act_through = self.active & self.through
+        self.changed = False
+
+    def _halt(self, t: int) -> np.ndarray:
+        """Who must consider stopping at step t: a light that is not green, or (unprotected left turns) oncoming
+        traffic close to or in the junction."""
+        halt = self.must_stop[t]
+        if self.any_left:
+            s, v = self.s, self.v
+            oncoming = self.act_through & (((s > self.onc_lo - 2.0 * v) & (v > 0.5)) | (s > self.s_stop)) \
+                & (s < self.s_conflict)
+            busy = np.bincount(self.arm[oncoming], minlength=self.n_arms + 1) > 0
+            busy[self.n_arms] = False
+            halt = halt | (self.gives_way & busy[self.yield_arm])
+        return halt
+
+    def step(self, t: int, dt: float) -> None:
+        if self.changed:
+            self._find_leaders()
+        s, v = self.s, self.v
+        gap = s[self.lead] - s - self.hl_pair
+        v_lead = v[self.lead]
+        d_stop = self.stop_front - s
+        stop = self._halt(t) & (d_stop > -0.5) & (d_stop < gap) & (d_stop * self.brake_div[t] > v * v)
         gap = np.where(stop, d_stop, gap)
         v_lead = np.where(stop, 0.0, v_lead)
-        v_des = np.where(s < s_exit, np.minimum(v0, np.sqrt(vt2 + 3.0 * np.maximum(s_stop - s, 0.0))), v0)
-        s_star = 2.0 + np.maximum(0.0, v * th + v * (v - v_lead) / sqrt_ab)
-        acc = a_max * (1.0 - (v / v_des) ** 4 - (s_star / np.maximum(gap, 0.1)) ** 2)
-        vn = np.maximum(v + np.clip(acc, -7.0, a_max) * dt, 0.0)
-        s = np.where(active, np.minimum(s + 0.5 * (v + vn) * dt, s_cap), s)
-        v = np.where(active, vn, v)
-        gone = active & (s >= s_end_free)
+        v_des = np.where(s < self.s_exit, np.minimum(self.v0, np.sqrt(self.vt2 + 3.0 * np.maximum(self.s_stop - s,
+                                                                                                0.0))), self.v0)
+        s_star = 2.0 + np.maximum(0.0, v * self.th + v * (v - v_lead) / self.sqrt_ab)
+        acc = self.a_max * (1.0 - (v / v_des) ** 4 - (s_star / np.maximum(gap, 0.1)) ** 2)
+        vn = np.maximum(v + np.clip(acc, -7.0, self.a_max) * dt, 0.0)
+        self.s = np.where(self.active, np.minimum(s + 0.5 * (v + vn) * dt, self.s_cap), s)
+        self.v = np.where(self.active, vn, v)
+        gone = self.active & (self.s >= self.s_end_free)
         if gone.any():
-            active &= ~gone
-            changed = True
-    out_s, out_a = out_s[:, :n], out_a[:, :n]
-    return out_s, out_a, switch
+            self.active &= ~gone
+            self.changed = True

@@ -71,115 +71,127 @@ def spawn_movers(
     rng: np.random.Generator, net: RoadNetwork, lights: np.ndarray, num_steps: int, current_step: int, dt: float
 ) -> list[Mover]:
     """Ego, focal, queued and moving traffic on every lane, and arrivals at the far ends during the scene."""
-    arms = net.arms
-    density = float(rng.uniform(0.3, 0.85))
-    movers: list[Mover] = []
+    spawner = _Spawner(rng, net, lights, float(rng.uniform(0.3, 0.85)))
+    spawner.ego_and_focal(current_step, dt)
+    for (ai, kind), options in net.in_routes.items():
+        if kind != "bike" and options:
+            spawner.approach(ai, kind, options, num_steps, dt)
+    for (_bi, kind), r in net.out_routes.items():
+        if kind != "bike":
+            spawner.leaving(r)
+    spawner.cyclists()
+    return spawner.movers
 
-    def vehicle_type() -> str:
-        x = rng.random()
+
+class _Spawner:
+    """Places the movers of one scene; every draw from `rng` in a fixed order, so a seed fixes the scene."""
+
+    def __init__(self, rng: np.random.Generator, net: RoadNetwork, lights: np.ndarray, density: float) -> None:
+        self.rng, self.net, self.lights, self.density = rng, net, lights, density
+        self.movers: list[Mover] = []
+        self.taken: list[tuple[int, float, float]] = []  # (group, s, clearance) of placed agents
+
+    def vehicle_type(self) -> str:
+        x = self.rng.random()
         return "bus" if x < 0.04 else ("motorcyclist" if x < 0.07 else "vehicle")
 
-    def new(route: int, group: int, s: float, v: float, spawn: int, otype: str, role: str = "") -> Mover:
+    def new(self, route: int, group: int, s: float, v: float, spawn: int, otype: str, role: str = "") -> Mover:
+        rng = self.rng
         if otype == "cyclist":
             v0 = float(rng.uniform(3.5, 6.5))
         elif otype == "bus":
             v0 = float(rng.uniform(7.0, 11.0))
         else:
             v0 = float(rng.uniform(8.5, 13.5))
-        return Mover(
-            route,
-            group,
-            s,
-            min(v, v0),
-            spawn,
-            otype,
-            draw_size(rng, otype),
-            v0,
-            float(rng.uniform(1.0, 2.0)),
-            float(rng.uniform(1.8, 3.0)),
-            float(rng.uniform(0.9, 1.8)),
-            role=role,
-        )
+        return Mover(route, group, s, min(v, v0), spawn, otype, draw_size(rng, otype), v0,
+                     float(rng.uniform(1.0, 2.0)), float(rng.uniform(1.8, 3.0)), float(rng.uniform(0.9, 1.8)),
+                     role=role)
 
-    vehicle_keys = [k for k, o in net.in_routes.items() if k[1] != "bike" and o]
-    ego_key = vehicle_keys[int(rng.integers(len(vehicle_keys)))]
-    multi = [k for k in vehicle_keys if k != ego_key and len(net.in_routes[k]) >= 2]
-    pool = multi or [k for k in vehicle_keys if k != ego_key]
-    green = [k for k in pool if lights[current_step, k[0]] == GREEN]
-    if green and rng.random() < 0.8:  # mostly a focal that goes through the junction in its future
-        pool = green
-    focal_key = pool[int(rng.integers(len(pool)))]
-    for key, role in ((ego_key, "ego"), (focal_key, "focal")):
-        r = net.in_routes[key][int(rng.integers(len(net.in_routes[key])))]
-        route = net.routes[r]
-        v_init = float(rng.uniform(5.0, 11.0)) if role == "ego" else float(rng.uniform(4.0, 10.0))
-        if role == "ego":
-            s0 = route.s_stop - float(rng.uniform(25.0, 70.0))
-        else:  # near the stop line at the current step, so its future branches at the junction
-            s0 = route.s_stop - float(rng.uniform(5.0, 30.0)) - v_init * current_step * dt
-        m = new(r, route.group, max(s0, 1.0), v_init, 0, "vehicle" if role == "ego" else vehicle_type(), role)
-        m.v0 = min(m.v0, 12.5)
-        movers.append(m)
-    taken = [(m.group, m.s, 14.0) for m in movers]
+    def free(self, group: int, s: float) -> bool:
+        return all(g != group or abs(s - ts) > clear for g, ts, clear in self.taken)
 
-    def free(group: int, s: float) -> bool:
-        return all(g != group or abs(s - ts) > clear for g, ts, clear in taken)
+    def ego_and_focal(self, current_step: int, dt: float) -> None:
+        rng, net = self.rng, self.net
+        vehicle_keys = [k for k, o in net.in_routes.items() if k[1] != "bike" and o]
+        ego_key = vehicle_keys[int(rng.integers(len(vehicle_keys)))]
+        multi = [k for k in vehicle_keys if k != ego_key and len(net.in_routes[k]) >= 2]
+        pool = multi or [k for k in vehicle_keys if k != ego_key]
+        green = [k for k in pool if self.lights[current_step, k[0]] == GREEN]
+        if green and rng.random() < 0.8:  # mostly a focal that goes through the junction in its future
+            pool = green
+        focal_key = pool[int(rng.integers(len(pool)))]
+        for key, role in ((ego_key, "ego"), (focal_key, "focal")):
+            r = net.in_routes[key][int(rng.integers(len(net.in_routes[key])))]
+            route = net.routes[r]
+            v_init = float(rng.uniform(5.0, 11.0)) if role == "ego" else float(rng.uniform(4.0, 10.0))
+            if role == "ego":
+                s0 = route.s_stop - float(rng.uniform(25.0, 70.0))
+            else:  # near the stop line at the current step, so its future branches at the junction
+                s0 = route.s_stop - float(rng.uniform(5.0, 30.0)) - v_init * current_step * dt
+            m = self.new(r, route.group, max(s0, 1.0), v_init, 0, "vehicle" if role == "ego" else self.vehicle_type(),
+                         role)
+            m.v0 = min(m.v0, 12.5)
+            self.movers.append(m)
+        self.taken = [(m.group, m.s, 14.0) for m in self.movers]
 
-    for (ai, kind), options in net.in_routes.items():
-        if kind == "bike" or not options:
-            continue
+    def approach(self, ai: int, kind: str, options: list[int], num_steps: int, dt: float) -> None:
+        """A queue or platoon on one approach lane, then arrivals at its far end, some changing lanes."""
+        rng, net = self.rng, self.net
         group = net.routes[options[0]].group
         s_stop = net.routes[options[0]].s_stop
-        red = lights[0, ai] != GREEN
+        red = self.lights[0, ai] != GREEN
         other = "outer" if kind == "inner" else "inner"
         s = s_stop - float(rng.uniform(1.0, 15.0))
         platoon: list[float] = []
-        while s > 5.0:  # queue / platoon on the approach, placed from the stop line backwards
-            if free(group, s):
+        while s > 5.0:  # placed from the stop line backwards
+            if self.free(group, s):
                 platoon.append(s)
-            s -= 6.0 + float(rng.uniform(3.0, 45.0)) / density
+            s -= 6.0 + float(rng.uniform(3.0, 45.0)) / self.density
         arrivals: list[int] = []
-        rate = density * float(rng.uniform(0.06, 0.16))  # arrivals per second at the far end
+        rate = self.density * float(rng.uniform(0.06, 0.16))  # arrivals per second at the far end
         t = float(rng.exponential(1.0 / rate))
         while t < num_steps * dt:
             arrivals.append(int(t / dt) + 1)
             t += float(rng.exponential(1.0 / rate)) + 1.0
+        offsets = net.arms[ai].offsets
         for s0, spawn in [(x, 0) for x in platoon] + [(0.0, k) for k in arrivals]:
             ramp = float(rng.uniform(20.0, 35.0))
             lc_to = s_stop - 5.0 - 0.5 * ramp
-            change = other in arms[ai].offsets and s0 + 0.5 * ramp < lc_to and rng.random() < 0.18
+            change = other in offsets and s0 + 0.5 * ramp < lc_to and rng.random() < 0.18
             target = net.in_routes[(ai, other) if change else (ai, kind)]
             r = target[int(rng.integers(len(target)))]
             v = 0.0 if spawn == 0 and red and s_stop - s0 < 40.0 else float(rng.uniform(6.0, 12.0))
-            m = new(r, group, s0, v, spawn, vehicle_type())
+            m = self.new(r, group, s0, v, spawn, self.vehicle_type())
             if change:
-                m.lane_change = arms[ai].offsets[other] - arms[ai].offsets[kind]
+                m.lane_change = offsets[other] - offsets[kind]
                 m.lc_group, m.lc_ramp, m.lc_to = net.routes[r].group, ramp, lc_to
                 m.lc_from = float(rng.uniform(s0 + 0.5 * ramp, lc_to))
-            movers.append(m)
-        taken += [(group, x, 8.0) for x in platoon]
-    for (_bi, kind), r in net.out_routes.items():
-        if kind == "bike":
-            continue
-        length = net.routes[r].path.length
+            self.movers.append(m)
+        self.taken += [(group, x, 8.0) for x in platoon]
+
+    def leaving(self, r: int) -> None:
+        """Traffic already on an exit lane."""
+        rng, route = self.rng, self.net.routes[r]
         s = float(rng.uniform(0.0, 25.0))
-        while s < length - 10.0:
-            movers.append(new(r, net.routes[r].group, s, float(rng.uniform(7.0, 12.0)), 0, vehicle_type()))
-            s += 6.0 + float(rng.uniform(10.0, 60.0)) / density
-    # Cyclists: on bike lanes where there are some, otherwise at the kerb of the outer lane, in the car queue.
-    for _ in range(int(rng.integers(0, 4))):
-        keys = [k for k, o in net.in_routes.items() if k[1] == "bike" and o]
-        keys = keys or [k for k, o in net.in_routes.items() if k[1] == "outer" and o]
-        key = keys[int(rng.integers(len(keys)))]
-        options = net.in_routes[key]
-        r = options[int(rng.integers(len(options)))]
-        route = net.routes[r]
-        s0 = float(rng.uniform(0.0, route.s_stop))
-        if not free(route.group, s0):
-            continue
-        m = new(r, route.group, s0, float(rng.uniform(3.0, 6.0)), 0, "cyclist")
-        if key[1] == "outer":
-            m.lateral = -(0.5 * net.lane_width - 0.8)
-        movers.append(m)
-        taken.append((route.group, s0, 8.0))
-    return movers
+        while s < route.path.length - 10.0:
+            self.movers.append(self.new(r, route.group, s, float(rng.uniform(7.0, 12.0)), 0, self.vehicle_type()))
+            s += 6.0 + float(rng.uniform(10.0, 60.0)) / self.density
+
+    def cyclists(self) -> None:
+        """On bike lanes where there are some, otherwise at the kerb of the outer lane, in the car queue."""
+        rng, net = self.rng, self.net
+        for _ in range(int(rng.integers(0, 4))):
+            keys = [k for k, o in net.in_routes.items() if k[1] == "bike" and o]
+            keys = keys or [k for k, o in net.in_routes.items() if k[1] == "outer" and o]
+            key = keys[int(rng.integers(len(keys)))]
+            options = net.in_routes[key]
+            r = options[int(rng.integers(len(options)))]
+            route = net.routes[r]
+            s0 = float(rng.uniform(0.0, route.s_stop))
+            if not self.free(route.group, s0):
+                continue
+            m = self.new(r, route.group, s0, float(rng.uniform(3.0, 6.0)), 0, "cyclist")
+            if key[1] == "outer":
+                m.lateral = -(0.5 * net.lane_width - 0.8)
+            self.movers.append(m)
+            self.taken.append((route.group, s0, 8.0))

@@ -227,142 +227,174 @@ def _outline(arms: list[Arm], r_in: float, rng: np.random.Generator) -> np.ndarr
 
 def build_network(rng: np.random.Generator, ground: Ground) -> RoadNetwork:
     """Lay out a signalised 4-way or T-junction with lanes, connectors, crosswalks and drivable areas."""
-    lane_ids = IdSequence(rng, 100_000_000, 480_000_000)
-    cw_ids = IdSequence(rng, 10_000_000, 40_000_000)
-    area_ids = IdSequence(rng, 10_000_000, 40_000_000)
-    w = float(rng.uniform(3.3, 3.8))
-    rot = float(rng.uniform(-math.pi, math.pi))
-    four_way = bool(rng.random() < 0.7)
-    base = [0.0, 0.5 * math.pi, math.pi, 1.5 * math.pi]
-    if not four_way:
-        base.pop(int(rng.integers(4)))
-    # Bike lanes, parking and bus lanes are per road (both directions), roads are arm pairs 0/2 and 1/3.
-    road_bike = [bool(rng.random() < 0.4), bool(rng.random() < 0.4)]
-    road_park = [bool(rng.random() < 0.35), bool(rng.random() < 0.35)]
-    bus_road = int(rng.integers(2)) if rng.random() < 0.15 else -1
-    center_mark = str(
-        rng.choice(
-            ["DOUBLE_SOLID_YELLOW", "SOLID_YELLOW", "DASHED_YELLOW", "DASH_SOLID_YELLOW"], p=[0.5, 0.2, 0.1, 0.2]
-        )
-    )
-    arms: list[Arm] = []
-    for b in base:
-        road = int(round(b / (0.5 * math.pi))) % 2
-        ang = rot + b + float(rng.uniform(-0.1, 0.1))
-        u = np.array([math.cos(ang), math.sin(ang)])
-        wb = 1.6 if road_bike[road] else 0.0
-        offsets = {"inner": 0.5 * w, "outer": 1.5 * w}
-        widths = {"inner": w, "outer": w}
-        if wb:
-            offsets["bike"], widths["bike"] = 2 * w + 0.5 * wb, wb
-        hw = 2 * w + wb + (2.4 if road_park[road] else 0.4)
-        arms.append(
-            Arm(ang, u, rot90(u), float(rng.uniform(130.0, 160.0)), hw, offsets, widths, road_park[road], road)
-        )
-    arms.sort(key=lambda a: a.angle)
-    stem = -1
-    if not four_way:  # the stem is the arm without an opposite
-        for i, a in enumerate(arms):
-            if all(abs(angle_diff(o.angle, a.angle + math.pi)) > 0.6 for o in arms):
-                stem = i
-    for i, a in enumerate(arms):
-        a.phase = (1 if i == stem else 0) if not four_way else i % 2
-    r_box = max(a.hw for a in arms) + 1.0
-    cw_w = float(rng.uniform(3.0, 4.5))
-    r_cross = (r_box + 0.5, r_box + 0.5 + cw_w)
-    r_stop = r_cross[1] + 1.5
-
+    ids = (IdSequence(rng, 100_000_000, 480_000_000), IdSequence(rng, 10_000_000, 40_000_000),
+           IdSequence(rng, 10_000_000, 40_000_000))
+    layout = _Layout.draw(rng)
     lanes: list[SceneLane] = []
-    for arm in arms:
-        (ux, uy), (nx, ny) = arm.u.tolist(), arm.n.tolist()
+    for arm in layout.arms:
         for direction in ("in", "out"):
-            cuts = _cuts(rng, r_stop, arm.length)
-            sign = 1.0 if direction == "in" else -1.0
-            chains: dict[str, list[int]] = {}
-            n_seg = len(cuts) - 1
-            # Marks of the shared boundaries are drawn once so that both lanes beside a line agree.
-            betweens = ["DASHED_WHITE"] * n_seg
-            if direction == "in" and rng.random() < 0.5:
-                betweens[-1] = "SOLID_WHITE"
-            kerbs = ["SOLID_WHITE" if "bike" in arm.offsets or rng.random() < 0.6 else "NONE"] * n_seg
-            for kind, off in arm.offsets.items():
-                bus = kind == "outer" and arm.road == bus_road
-                lane_type = "BIKE" if kind == "bike" else ("BUS" if bus else "VEHICLE")
-                chain: list[int] = []
-                for k in range(n_seg):
-                    r_a, r_b = cuts[k], cuts[k + 1]
-                    if direction == "in":
-                        r_a, r_b = cuts[n_seg - k], cuts[n_seg - k - 1]
-                    lat = sign * off
-                    p0 = (r_a * ux + lat * nx, r_a * uy + lat * ny)
-                    p1 = (r_b * ux + lat * nx, r_b * uy + lat * ny)
-                    last_in = direction == "in" and k == n_seg - 1
-                    if kind == "inner":
-                        cm = center_mark if direction == "in" else _mirror_mark(center_mark)
-                        marks = (cm, betweens[k])
-                    elif kind == "outer":
-                        marks = (betweens[k], kerbs[k])
-                    else:
-                        marks = ("SOLID_WHITE", "NONE")
-                    lanes.append(
-                        _make_lane(
-                            lane_ids.take(),
-                            _straight_geometry(p0, p1, arm.widths[kind], rng),
-                            marks=marks,
-                            lane_type=lane_type,
-                            control=last_in,
-                        )
-                    )
-                    chain.append(len(lanes) - 1)
-                for x, y in zip(chain[:-1], chain[1:], strict=True):
-                    lanes[x].successors.append(lanes[y].lane_id)
-                    lanes[y].predecessors.append(lanes[x].lane_id)
-                # Links that leave the local map, as real AV2 maps have.
-                if direction == "in":
-                    lanes[chain[0]].predecessors.append(lane_ids.take())
-                else:
-                    lanes[chain[-1]].successors.append(lane_ids.take())
-                chains[kind] = chain
-            # Same-direction neighbours, segment by segment (the cuts are shared).
-            order = [k for k in LANE_KINDS if k in chains]
-            for left_kind, right_kind in zip(order[:-1], order[1:], strict=True):
-                for x, y in zip(chains[left_kind], chains[right_kind], strict=True):
-                    lanes[x].right_neighbor = lanes[y].lane_id
-                    lanes[y].left_neighbor = lanes[x].lane_id
-            if direction == "in":
-                arm.in_chain = chains
-            else:
-                arm.out_chain = chains
-
+            _arm_lanes(rng, ids[0], layout, arm, direction, lanes)
     routes: list[Route] = []
-    in_routes: dict[tuple[int, str], list[int]] = {}
-    out_routes: dict[tuple[int, str], int] = {}
-    for bi, arm in enumerate(arms):
-        for kind, off in arm.offsets.items():
-            p0 = r_stop * arm.u - off * arm.n
-            p1 = arm.length * arm.u - off * arm.n
-            routes.append(
-                Route(
-                    MotionPath.make(np.stack([p0, p1])),
-                    100 + 10 * bi + LANE_KINDS.index(kind),
-                    -1,
-                    -math.inf,
-                    -math.inf,
-                    math.inf,
-                    "NONE",
-                )
-            )
-            out_routes[(bi, kind)] = len(routes) - 1
+    out_routes = _exit_routes(layout, routes)
+    in_routes = _connectors(rng, ids[0], layout, lanes, routes)
+    crosswalks: list[SceneCrosswalk] = []
+    for arm in layout.arms:
+        if rng.random() < 0.85:
+            e = [np.stack([r * arm.u - arm.hw * arm.n, r * arm.u + arm.hw * arm.n]) for r in layout.r_cross]
+            if rng.random() < 0.5:
+                e = [x[::-1] for x in e]
+            crosswalks.append(SceneCrosswalk(ids[1].take(), ground.lift(e[0]), ground.lift(e[1])))
+    areas = _areas(rng, ids[2], layout, ground)
+    _lift_lanes(lanes, ground)
+    return RoadNetwork(lanes, crosswalks, areas, layout.arms, layout.r_stop, layout.r_cross, routes, in_routes,
+                       out_routes, layout.lane_width)
 
-    def find_arm(angle: float) -> int:
+
+@dataclass
+class _Layout:
+    """The junction's shape: its arms, lane width, stop-line and crosswalk radii, the centre line's mark."""
+
+    arms: list[Arm]
+    lane_width: float
+    r_stop: float
+    r_cross: tuple[float, float]
+    center_mark: str
+    bus_road: int
+
+    @classmethod
+    def draw(cls, rng: np.random.Generator) -> _Layout:
+        w = float(rng.uniform(3.3, 3.8))
+        rot = float(rng.uniform(-math.pi, math.pi))
+        four_way = bool(rng.random() < 0.7)
+        base = [0.0, 0.5 * math.pi, math.pi, 1.5 * math.pi]
+        if not four_way:
+            base.pop(int(rng.integers(4)))
+        # Bike lanes, parking and bus lanes are per road (both directions), roads are arm pairs 0/2 and 1/3.
+        road_bike = [bool(rng.random() < 0.4), bool(rng.random() < 0.4)]
+        road_park = [bool(rng.random() < 0.35), bool(rng.random() < 0.35)]
+        bus_road = int(rng.integers(2)) if rng.random() < 0.15 else -1
+        center_mark = str(
+            rng.choice(
+                ["DOUBLE_SOLID_YELLOW", "SOLID_YELLOW", "DASHED_YELLOW", "DASH_SOLID_YELLOW"], p=[0.5, 0.2, 0.1, 0.2]
+            )
+        )
+        arms: list[Arm] = []
+        for b in base:
+            road = int(round(b / (0.5 * math.pi))) % 2
+            ang = rot + b + float(rng.uniform(-0.1, 0.1))
+            u = np.array([math.cos(ang), math.sin(ang)])
+            wb = 1.6 if road_bike[road] else 0.0
+            offsets = {"inner": 0.5 * w, "outer": 1.5 * w}
+            widths = {"inner": w, "outer": w}
+            if wb:
+                offsets["bike"], widths["bike"] = 2 * w + 0.5 * wb, wb
+            hw = 2 * w + wb + (2.4 if road_park[road] else 0.4)
+            arms.append(
+                Arm(ang, u, rot90(u), float(rng.uniform(130.0, 160.0)), hw, offsets, widths, road_park[road], road)
+            )
+        arms.sort(key=lambda a: a.angle)
+        stem = -1
+        if not four_way:  # the stem is the arm without an opposite
+            for i, a in enumerate(arms):
+                if all(abs(angle_diff(o.angle, a.angle + math.pi)) > 0.6 for o in arms):
+                    stem = i
+        for i, a in enumerate(arms):
+            a.phase = (1 if i == stem else 0) if not four_way else i % 2
+        r_box = max(a.hw for a in arms) + 1.0
+        cw_w = float(rng.uniform(3.0, 4.5))
+        r_cross = (r_box + 0.5, r_box + 0.5 + cw_w)
+        return cls(arms, w, r_cross[1] + 1.5, r_cross, center_mark, bus_road)
+
+    def find_arm(self, angle: float) -> int:
+        """The arm pointing within 0.6 rad of `angle`, or -1."""
+        arms = self.arms
         best = min(range(len(arms)), key=lambda j: abs(angle_diff(arms[j].angle, angle)))
         return best if abs(angle_diff(arms[best].angle, angle)) < 0.6 else -1
 
+
+def _lane_marks(layout: _Layout, kind: str, direction: str, between: str, kerb: str) -> tuple[str, str]:
+    """(left, right) marks of a straight lane of `kind`."""
+    if kind == "inner":
+        return (layout.center_mark if direction == "in" else _mirror_mark(layout.center_mark), between)
+    if kind == "outer":
+        return between, kerb
+    return "SOLID_WHITE", "NONE"
+
+
+def _arm_lanes(rng: np.random.Generator, lane_ids: IdSequence, layout: _Layout, arm: Arm, direction: str,
+               lanes: list[SceneLane]) -> None:
+    """The straight lane segments of one arm in one direction, linked in a chain per lane and to their
+    same-direction neighbours; `arm.in_chain` / `arm.out_chain` record them."""
+    (ux, uy), (nx, ny) = arm.u.tolist(), arm.n.tolist()
+    cuts = _cuts(rng, layout.r_stop, arm.length)
+    sign = 1.0 if direction == "in" else -1.0
+    chains: dict[str, list[int]] = {}
+    n_seg = len(cuts) - 1
+    # Marks of the shared boundaries are drawn once so that both lanes beside a line agree.
+    betweens = ["DASHED_WHITE"] * n_seg
+    if direction == "in" and rng.random() < 0.5:
+        betweens[-1] = "SOLID_WHITE"
+    kerbs = ["SOLID_WHITE" if "bike" in arm.offsets or rng.random() < 0.6 else "NONE"] * n_seg
+    for kind, off in arm.offsets.items():
+        bus = kind == "outer" and arm.road == layout.bus_road
+        lane_type = "BIKE" if kind == "bike" else ("BUS" if bus else "VEHICLE")
+        chain: list[int] = []
+        for k in range(n_seg):
+            r_a, r_b = cuts[k], cuts[k + 1]
+            if direction == "in":
+                r_a, r_b = cuts[n_seg - k], cuts[n_seg - k - 1]
+            lat = sign * off
+            p0 = (r_a * ux + lat * nx, r_a * uy + lat * ny)
+            p1 = (r_b * ux + lat * nx, r_b * uy + lat * ny)
+            lanes.append(_make_lane(lane_ids.take(), _straight_geometry(p0, p1, arm.widths[kind], rng),
+                                    marks=_lane_marks(layout, kind, direction, betweens[k], kerbs[k]),
+                                    lane_type=lane_type, control=direction == "in" and k == n_seg - 1))
+            chain.append(len(lanes) - 1)
+        for x, y in zip(chain[:-1], chain[1:], strict=True):
+            lanes[x].successors.append(lanes[y].lane_id)
+            lanes[y].predecessors.append(lanes[x].lane_id)
+        # Links that leave the local map, as real AV2 maps have.
+        if direction == "in":
+            lanes[chain[0]].predecessors.append(lane_ids.take())
+        else:
+            lanes[chain[-1]].successors.append(lane_ids.take())
+        chains[kind] = chain
+    # Same-direction neighbours, segment by segment (the cuts are shared).
+    order = [k for k in LANE_KINDS if k in chains]
+    for left_kind, right_kind in zip(order[:-1], order[1:], strict=True):
+        for x, y in zip(chains[left_kind], chains[right_kind], strict=True):
+            lanes[x].right_neighbor = lanes[y].lane_id
+            lanes[y].left_neighbor = lanes[x].lane_id
+    if direction == "in":
+        arm.in_chain = chains
+    else:
+        arm.out_chain = chains
+
+
+def _exit_routes(layout: _Layout, routes: list[Route]) -> dict[tuple[int, str], int]:
+    """A route along every outgoing lane (traffic already leaving the junction); (arm, kind) -> route index."""
+    out_routes: dict[tuple[int, str], int] = {}
+    for bi, arm in enumerate(layout.arms):
+        for kind, off in arm.offsets.items():
+            p0 = layout.r_stop * arm.u - off * arm.n
+            p1 = arm.length * arm.u - off * arm.n
+            routes.append(Route(MotionPath.make(np.stack([p0, p1])), 100 + 10 * bi + LANE_KINDS.index(kind), -1,
+                                -math.inf, -math.inf, math.inf, "NONE"))
+            out_routes[(bi, kind)] = len(routes) - 1
+    return out_routes
+
+
+def _connectors(rng: np.random.Generator, lane_ids: IdSequence, layout: _Layout, lanes: list[SceneLane],
+                routes: list[Route]) -> dict[tuple[int, str], list[int]]:
+    """The junction's connector lanes (straight on, left from the inner lane, right from the outer one) and the
+    routes through them; (arm, kind) -> the route indices starting on that approach lane."""
+    arms, r_stop = layout.arms, layout.r_stop
+    in_routes: dict[tuple[int, str], list[int]] = {}
     for ai, arm in enumerate(arms):
         options = [
-            ("NONE", find_arm(arm.angle + math.pi)),
-            ("LEFT", find_arm(arm.angle - 0.5 * math.pi)),
-            ("RIGHT", find_arm(arm.angle + 0.5 * math.pi)),
+            ("NONE", layout.find_arm(arm.angle + math.pi)),
+            ("LEFT", layout.find_arm(arm.angle - 0.5 * math.pi)),
+            ("RIGHT", layout.find_arm(arm.angle + 0.5 * math.pi)),
         ]
         for kind, off in arm.offsets.items():
             in_routes[(ai, kind)] = []
@@ -375,10 +407,8 @@ def build_network(rng: np.random.Generator, ground: Ground) -> RoadNetwork:
                     continue
                 out = arms[bi]
                 p0 = r_stop * arm.u + off * arm.n
-                d0 = -arm.u
                 p3 = r_stop * out.u - out.offsets[kind] * out.n
-                d3 = out.u
-                dense = bezier(p0, d0, p3, d3, 48)
+                dense = bezier(p0, -arm.u, p3, out.u, 48)
                 lane_type = lanes[arm.in_chain[kind][-1]].lane_type
                 conn = _make_lane(
                     lane_ids.take(),
@@ -395,28 +425,32 @@ def build_network(rng: np.random.Generator, ground: Ground) -> RoadNetwork:
                 last_in.successors.append(conn.lane_id)
                 first_out.predecessors.append(conn.lane_id)
                 lanes.append(conn)
-                approach = np.stack([arm.length * arm.u + off * arm.n, p0])
-                exit_ = np.stack([p3, out.length * out.u - out.offsets[kind] * out.n])
-                path = MotionPath.make(np.concatenate([approach, dense[1:-1], exit_]))
-                s_stop = arm.length - r_stop
-                conn_len = float(arc_length(dense)[-1])
-                radius = float(np.hypot(*(p3 - p0))) / math.sqrt(2.0)
-                v_turn = math.inf if turn == "NONE" else float(np.clip(math.sqrt(2.5 * radius), 3.5, 8.0))
-                group = 10 * ai + LANE_KINDS.index(kind)
-                opposing = find_arm(arm.angle + math.pi) if turn == "LEFT" else -1
-                routes.append(Route(path, group, ai, s_stop, s_stop + conn_len, v_turn, turn, opposing))
+                routes.append(_turn_route(layout, ai, kind, turn, p0, p3, dense, out.offsets[kind], bi))
                 in_routes[(ai, kind)].append(len(routes) - 1)
+    return in_routes
 
-    crosswalks: list[SceneCrosswalk] = []
-    for arm in arms:
-        if rng.random() < 0.85:
-            e = [np.stack([r * arm.u - arm.hw * arm.n, r * arm.u + arm.hw * arm.n]) for r in r_cross]
-            if rng.random() < 0.5:
-                e = [x[::-1] for x in e]
-            crosswalks.append(SceneCrosswalk(cw_ids.take(), ground.lift(e[0]), ground.lift(e[1])))
 
+def _turn_route(layout: _Layout, ai: int, kind: str, turn: str, p0: np.ndarray, p3: np.ndarray, dense: np.ndarray,
+                out_offset: float, bi: int) -> Route:
+    """Approach lane -> connector `dense` -> exit lane, with its stop line, turn speed and whom it gives way to."""
+    arm, out = layout.arms[ai], layout.arms[bi]
+    approach = np.stack([arm.length * arm.u + arm.offsets[kind] * arm.n, p0])
+    exit_ = np.stack([p3, out.length * out.u - out_offset * out.n])
+    path = MotionPath.make(np.concatenate([approach, dense[1:-1], exit_]))
+    s_stop = arm.length - layout.r_stop
+    conn_len = float(arc_length(dense)[-1])
+    radius = float(np.hypot(*(p3 - p0))) / math.sqrt(2.0)
+    v_turn = math.inf if turn == "NONE" else float(np.clip(math.sqrt(2.5 * radius), 3.5, 8.0))
+    group = 10 * ai + LANE_KINDS.index(kind)
+    opposing = layout.find_arm(arm.angle + math.pi) if turn == "LEFT" else -1
+    return Route(path, group, ai, s_stop, s_stop + conn_len, v_turn, turn, opposing)
+
+
+def _areas(rng: np.random.Generator, area_ids: IdSequence, layout: _Layout, ground: Ground) -> list[SceneArea]:
+    """The drivable area around every arm, and 0-2 driveways: separate polygons that touch the kerb."""
+    arms, r_stop = layout.arms, layout.r_stop
     areas = [SceneArea(area_ids.take(), ground.lift(_outline(arms, r_stop, rng)))]
-    for _ in range(int(rng.integers(0, 3))):  # driveways: separate polygons that touch the kerb
+    for _ in range(int(rng.integers(0, 3))):
         arm = arms[int(rng.integers(len(arms)))]
         side = 1.0 if rng.random() < 0.5 else -1.0
         r0 = float(rng.uniform(r_stop + 15.0, arm.length - 30.0))
@@ -427,6 +461,4 @@ def build_network(rng: np.random.Generator, ground: Ground) -> RoadNetwork:
         if side < 0:
             quad = quad[::-1]
         areas.append(SceneArea(area_ids.take(), ground.lift(quad)))
-
-    _lift_lanes(lanes, ground)
-    return RoadNetwork(lanes, crosswalks, areas, arms, r_stop, r_cross, routes, in_routes, out_routes, w)
+    return areas

@@ -258,25 +258,43 @@ def build_map(proto: scenario_pb2.Scenario, buf: bytes, buf_np: np.ndarray, feat
     # A dropped feature has no points (counts 0), so the points need no selection.
     kinds, counts = kinds[kept], counts[kept]
     points, piece_counts, piece_feature = _pieces(points, counts, kinds)
-    n_features = len(kept)
-    ptype = np.zeros(n_features, dtype=np.uint8)
-    for number, (_, polyline_type, _, _) in FEATURES.items():
-        ptype[kinds == number] = polyline_type
-    lane_type = np.where(kinds == 3, _lookup(_LANE_TYPES, sub_type, LaneType.NONE), 0).astype(np.uint8)
-    mark_type = np.where(kinds == 4, _lookup(_MARK_TYPES, sub_type, MarkType.UNKNOWN), 0).astype(np.uint8)
-    edge_type = np.where(kinds == 5, _lookup(_ROAD_EDGE_TYPES, sub_type, RoadEdgeType.UNKNOWN), 0).astype(np.uint8)
-    speed = np.where((kinds == 3) & (speed_mph > 0), speed_mph * MPH_TO_MPS, np.nan).astype(np.float32)
-
     builder = MapBuilder()
-    builder.extend(points, piece_counts, ptype[piece_feature], ids[piece_feature],
-                   lane_type=lane_type[piece_feature], mark_type=mark_type[piece_feature],
-                   road_edge_type=edge_type[piece_feature], speed_limit_mps=speed[piece_feature])
-    n_pieces = len(piece_feature)
+    attributes = _attributes(kinds, sub_type, speed_mph)
+    builder.extend(points, piece_counts, attributes.pop("polyline_type")[piece_feature], ids[piece_feature],
+                   **{name: values[piece_feature] for name, values in attributes.items()})
+    n_features, n_pieces = len(kept), len(piece_feature)
     first_piece = np.full(n_features, -1, dtype=np.int64)
     last_piece = np.full(n_features, -1, dtype=np.int64)
     last_piece[piece_feature] = np.arange(n_pieces)  # the last write per feature wins: its last piece
     first_piece[piece_feature[::-1]] = np.arange(n_pieces)[::-1]
-    # The pieces of a split feature follow each other: per feature, its SUCCESSOR chain, then its PREDECESSOR one.
+    _link_split_pieces(builder, first_piece, last_piece)
+    _link_features(builder, scan, keep, ids, first_piece, last_piece)
+    arrays = builder.build(origin, config.map_spacing_m, config.map_tolerance_m)
+    unique_ids, first_position = np.unique(ids, return_index=True)
+    lanes = first_position[kinds[first_position] == 3]
+    arrays["_lane_piece"] = dict(zip(ids[lanes].tolist(), first_piece[lanes].tolist()))
+    return arrays
+
+
+def _attributes(kinds: np.ndarray, sub_type: np.ndarray, speed_mph: np.ndarray) -> dict[str, np.ndarray]:
+    """Per kept feature: its polyline type, lane / mark / road-edge type from the proto's enum, speed limit."""
+    ptype = np.zeros(len(kinds), dtype=np.uint8)
+    for number, (_, polyline_type, _, _) in FEATURES.items():
+        ptype[kinds == number] = polyline_type
+    return {
+        "polyline_type": ptype,
+        "lane_type": np.where(kinds == 3, _lookup(_LANE_TYPES, sub_type, LaneType.NONE), 0).astype(np.uint8),
+        "mark_type": np.where(kinds == 4, _lookup(_MARK_TYPES, sub_type, MarkType.UNKNOWN), 0).astype(np.uint8),
+        "road_edge_type": np.where(kinds == 5, _lookup(_ROAD_EDGE_TYPES, sub_type, RoadEdgeType.UNKNOWN),
+                                   0).astype(np.uint8),
+        "speed_limit_mps": np.where((kinds == 3) & (speed_mph > 0), speed_mph * MPH_TO_MPS,
+                                    np.nan).astype(np.float32),
+    }
+
+
+def _link_split_pieces(builder: MapBuilder, first_piece: np.ndarray, last_piece: np.ndarray) -> None:
+    """The pieces of a split feature follow each other: per feature, its SUCCESSOR chain, then its PREDECESSOR
+    one."""
     split = np.flatnonzero(last_piece > first_piece)
     if len(split):
         chain = last_piece[split] - first_piece[split]
@@ -285,6 +303,11 @@ def build_map(proto: scenario_pb2.Scenario, buf: bytes, buf_np: np.ndarray, feat
         is_pred = q >= chain[row]
         piece = first_piece[split][row] + q % chain[row]
         builder.link_typed(piece + is_pred, np.where(is_pred, _PRED, _SUCC), piece + 1 - is_pred)
+
+
+def _link_features(builder: MapBuilder, scan: dict, keep: np.ndarray, ids: np.ndarray, first_piece: np.ndarray,
+                   last_piece: np.ndarray) -> None:
+    """The proto's links between features, as edges between their pieces (external where the target is absent)."""
     # Each link target once per (feature, relation), in first-seen order.
     position = np.cumsum(keep) - 1  # source feature index -> kept position
     num_features = len(keep)
@@ -324,7 +347,3 @@ def build_map(proto: scenario_pb2.Scenario, buf: bytes, buf_np: np.ndarray, feat
     for r in np.unique(rel).tolist():
         mask = rel == r
         builder.link(srcs[mask], EdgeType(r), dsts[mask])
-    arrays = builder.build(origin, config.map_spacing_m, config.map_tolerance_m)
-    lanes = first_position[kinds[first_position] == 3]
-    arrays["_lane_piece"] = dict(zip(ids[lanes].tolist(), first_piece[lanes].tolist()))
-    return arrays

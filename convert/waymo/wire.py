@@ -1,7 +1,7 @@
 """Wire-format walking: where each track's states, each map feature's points and each step's signal states begin in
 a Scenario record (positions only; values come from the proto or from the bulk decoders).
 
-It runs once per record on the hot path, so the walk is written out inline (see `locate`).
+It runs once per record on the hot path, so the walks are written out inline (see `locate`).
 """
 
 from __future__ import annotations
@@ -51,14 +51,13 @@ def locate(buf: bytes) -> tuple[list[int], list[int], list[int]]:
     per feature, and (payload start, end) per dynamic map state.
 
     -1 where not found; the lists follow the proto's order of tracks, map_features and dynamic_map_states. The
-    walk over the record's fields and the one over each feature's fields are written out inline (no per-field
-    tuples, no per-feature call), and so are the two-byte lengths (nearly every track, feature and state), which
-    took a third off the walk's time (bench/README.md).
+    walk over the record's fields is written out inline (no per-field tuples), and so are the two-byte lengths
+    (nearly every track, feature and state), which took a third off the walk's time (bench/README.md); each
+    feature's own fields are walked by `_feature_points`.
     """
     tracks: list[int] = []
     features: list[int] = []
     signals: list[int] = []
-    points_field = POINTS_FIELD
     end = len(buf)
     pos = 0
     while pos < end:
@@ -80,41 +79,8 @@ def locate(buf: bytes) -> tuple[list[int], list[int], list[int]]:
             start = pos
             pos += size
             number = key >> 3
-            if number == 8:  # a MapFeature: find its (last) known oneof and that one's first point
-                kind, first, kind_end = 0, -1, -1
-                sub = start
-                while sub < pos:
-                    sub_key_pos = sub
-                    sub_key = buf[sub]
-                    sub += 1
-                    if sub_key >= 0x80:
-                        sub_key, sub = read_varint(buf, sub_key_pos, pos)
-                    sub_wire = sub_key & 7
-                    if sub_wire == 2:
-                        sub_size = buf[sub]
-                        sub += 1
-                        if sub_size >= 0x80:
-                            if sub < pos and buf[sub] < 0x80:
-                                sub_size = (sub_size & 0x7F) | (buf[sub] << 7)
-                                sub += 1
-                            else:
-                                sub_size, sub = read_varint(buf, sub - 1, pos)
-                        sub_start = sub
-                        sub += sub_size
-                        field = points_field.get(sub_key >> 3)
-                        if field is not None:
-                            kind, first, kind_end = sub_key >> 3, _first(buf, sub_start, sub, field), sub
-                    elif sub_wire == 0:
-                        while buf[sub] >= 0x80:
-                            sub += 1
-                        sub += 1
-                    elif sub_wire == 1:
-                        sub += 8
-                    elif sub_wire == 5:
-                        sub += 4
-                    else:
-                        raise ValueError(f"wire type {sub_wire}")
-                features += (kind, first, kind_end)
+            if number == 8:  # a MapFeature
+                features += _feature_points(buf, start, pos)
             elif number == 2:
                 tracks += (_first(buf, start, pos, 3), pos)
             elif number == 7:
@@ -130,3 +96,42 @@ def locate(buf: bytes) -> tuple[list[int], list[int], list[int]]:
         else:
             raise ValueError(f"wire type {wire}")
     return tracks, features, signals
+
+
+def _feature_points(buf: bytes, sub: int, end: int, points_field: dict[int, int] = POINTS_FIELD
+                    ) -> tuple[int, int, int]:
+    """(oneof number, first point key, payload end) of the MapFeature in buf[sub:end]: its (last) known oneof and
+    that one's first point; (0, -1, -1) when it has none."""
+    kind, first, kind_end = 0, -1, -1
+    while sub < end:
+        sub_key_pos = sub
+        sub_key = buf[sub]
+        sub += 1
+        if sub_key >= 0x80:
+            sub_key, sub = read_varint(buf, sub_key_pos, end)
+        sub_wire = sub_key & 7
+        if sub_wire == 2:
+            sub_size = buf[sub]
+            sub += 1
+            if sub_size >= 0x80:
+                if sub < end and buf[sub] < 0x80:
+                    sub_size = (sub_size & 0x7F) | (buf[sub] << 7)
+                    sub += 1
+                else:
+                    sub_size, sub = read_varint(buf, sub - 1, end)
+            sub_start = sub
+            sub += sub_size
+            field = points_field.get(sub_key >> 3)
+            if field is not None:
+                kind, first, kind_end = sub_key >> 3, _first(buf, sub_start, sub, field), sub
+        elif sub_wire == 0:
+            while buf[sub] >= 0x80:
+                sub += 1
+            sub += 1
+        elif sub_wire == 1:
+            sub += 8
+        elif sub_wire == 5:
+            sub += 4
+        else:
+            raise ValueError(f"wire type {sub_wire}")
+    return kind, first, kind_end

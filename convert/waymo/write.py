@@ -69,7 +69,43 @@ def _direction_phase(lane: SceneLane) -> int:
 
 def _add_map(proto: scenario_pb2.Scenario, scene: Scene, rng: np.random.Generator, num_steps: int) -> None:
     o = np.asarray(scene.origin, dtype=np.float64)
-    next_id = max([lane.lane_id for lane in scene.lanes] + [0]) + 1
+    next_id = _add_lanes(proto, scene, o, max([lane.lane_id for lane in scene.lanes] + [0]) + 1)
+    for area in scene.areas:
+        feature = proto.map_features.add()
+        feature.id = next_id
+        next_id += 1
+        feature.road_edge.type = map_pb2.RoadEdge.TYPE_ROAD_EDGE_BOUNDARY
+        _set_points(feature.road_edge.polyline, np.concatenate([area.outline, area.outline[:1]]) + o)
+    for crossing in scene.crosswalks:
+        feature = proto.map_features.add()
+        feature.id = next_id
+        next_id += 1
+        _set_points(feature.crosswalk.polygon, np.concatenate([crossing.edge1, crossing.edge2[::-1]]) + o)
+
+    street = [lane for lane in scene.lanes if lane.lane_type != "BIKE" and not lane.is_intersection]
+    controlled = [lane for lane in scene.lanes if lane.has_traffic_control] or \
+        [lane for lane in scene.lanes if lane.is_intersection]
+    uncontrolled = [lane for lane in street if not lane.has_traffic_control] or street
+    for k in rng.choice(len(uncontrolled), size=min(len(uncontrolled), int(rng.integers(1, 3))), replace=False):
+        lane = uncontrolled[int(k)]
+        feature = proto.map_features.add()
+        feature.id = next_id
+        next_id += 1
+        feature.stop_sign.lane.append(int(lane.lane_id))
+        end = lane.centerline[-1] + o
+        feature.stop_sign.position.x, feature.stop_sign.position.y, feature.stop_sign.position.z = end.tolist()
+    for kind in ("speed_bump", "driveway"):
+        if not street:
+            break
+        feature = proto.map_features.add()
+        feature.id = next_id
+        next_id += 1
+        _set_points(getattr(feature, kind).polygon, _patch(kind, street[int(rng.integers(len(street)))]) + o)
+    _add_signals(proto, controlled, int(rng.integers(_CYCLE_STEPS)), o, num_steps)
+
+
+def _add_lanes(proto: scenario_pb2.Scenario, scene: Scene, o: np.ndarray, next_id: int) -> int:
+    """Every lane as a LaneCenter, then its marked boundaries as road lines (ids from `next_id`); the next id."""
     boundary_features: list[tuple[int, int, np.ndarray]] = []  # (id, road-line type, world points)
     for lane in scene.lanes:
         feature = proto.map_features.add()
@@ -107,52 +143,30 @@ def _add_map(proto: scenario_pb2.Scenario, scene: Scene, rng: np.random.Generato
         feature.id = feature_id
         feature.road_line.type = line_type
         _set_points(feature.road_line.polyline, points)
-    for area in scene.areas:
-        feature = proto.map_features.add()
-        feature.id = next_id
-        next_id += 1
-        feature.road_edge.type = map_pb2.RoadEdge.TYPE_ROAD_EDGE_BOUNDARY
-        _set_points(feature.road_edge.polyline, np.concatenate([area.outline, area.outline[:1]]) + o)
-    for crossing in scene.crosswalks:
-        feature = proto.map_features.add()
-        feature.id = next_id
-        next_id += 1
-        _set_points(feature.crosswalk.polygon, np.concatenate([crossing.edge1, crossing.edge2[::-1]]) + o)
+    return next_id
 
-    street = [lane for lane in scene.lanes if lane.lane_type != "BIKE" and not lane.is_intersection]
-    controlled = [lane for lane in scene.lanes if lane.has_traffic_control] or \
-        [lane for lane in scene.lanes if lane.is_intersection]
-    uncontrolled = [lane for lane in street if not lane.has_traffic_control] or street
-    for k in rng.choice(len(uncontrolled), size=min(len(uncontrolled), int(rng.integers(1, 3))), replace=False):
-        lane = uncontrolled[int(k)]
-        feature = proto.map_features.add()
-        feature.id = next_id
-        next_id += 1
-        feature.stop_sign.lane.append(int(lane.lane_id))
-        end = lane.centerline[-1] + o
-        feature.stop_sign.position.x, feature.stop_sign.position.y, feature.stop_sign.position.z = end.tolist()
-    for kind in ("speed_bump", "driveway"):
-        if not street:
-            break
-        lane = street[int(rng.integers(len(street)))]
-        mid = len(lane.centerline) // 2
-        c = lane.centerline[mid]
-        d = lane.centerline[min(mid + 1, len(lane.centerline) - 1)] - lane.centerline[max(mid - 1, 0)]
-        u = d / max(float(np.hypot(d[0], d[1])), 1e-9)
-        u[2] = 0.0
-        nrm = np.array([-u[1], u[0], 0.0])
-        if kind == "speed_bump":  # 0.6 m deep, across the lane
-            corners = [c - 0.3 * u - 1.75 * nrm, c + 0.3 * u - 1.75 * nrm, c + 0.3 * u + 1.75 * nrm,
-                       c - 0.3 * u + 1.75 * nrm]
-        else:  # a 6 m x 6 m entrance beside the road, on the right
-            base = c - 6.0 * nrm
-            corners = [base - 3 * u, base + 3 * u, base + 3 * u - 6 * nrm, base - 3 * u - 6 * nrm]
-        feature = proto.map_features.add()
-        feature.id = next_id
-        next_id += 1
-        _set_points(getattr(feature, kind).polygon, np.stack(corners) + o)
 
-    offset = int(rng.integers(_CYCLE_STEPS))
+def _patch(kind: str, lane: SceneLane) -> np.ndarray:
+    """The corners (local frame) of a speed bump across `lane` at its middle (0.6 m deep), or of a 6 m x 6 m
+    driveway entrance beside the road on its right."""
+    mid = len(lane.centerline) // 2
+    c = lane.centerline[mid]
+    d = lane.centerline[min(mid + 1, len(lane.centerline) - 1)] - lane.centerline[max(mid - 1, 0)]
+    u = d / max(float(np.hypot(d[0], d[1])), 1e-9)
+    u[2] = 0.0
+    nrm = np.array([-u[1], u[0], 0.0])
+    if kind == "speed_bump":
+        corners = [c - 0.3 * u - 1.75 * nrm, c + 0.3 * u - 1.75 * nrm, c + 0.3 * u + 1.75 * nrm,
+                   c - 0.3 * u + 1.75 * nrm]
+    else:
+        base = c - 6.0 * nrm
+        corners = [base - 3 * u, base + 3 * u, base + 3 * u - 6 * nrm, base - 3 * u - 6 * nrm]
+    return np.stack(corners)
+
+
+def _add_signals(proto: scenario_pb2.Scenario, controlled: list[SceneLane], offset: int, o: np.ndarray,
+                 num_steps: int) -> None:
+    """One dynamic map state per step: each controlled lane's light (cycling by its direction) and stop point."""
     phases = [(_direction_phase(lane), lane) for lane in controlled]
     for t in range(num_steps):
         dms = proto.dynamic_map_states.add()
