@@ -89,10 +89,10 @@ def write_json(path: Path | None, figures: dict) -> None:
 
 def time_conversion(dataset: str, items: list, split: str, config) -> tuple[float, float]:
     """Seconds spent in the dataset's read_scenario and in encode over the items (the conversion work)."""
-    from smartpretrain.convert.datasets import get_format
+    from smartpretrain.convert.datasets import get_dataset
     from smartpretrain.schema import encode
 
-    read = get_format(dataset).read
+    read = get_dataset(dataset).read
     t_read = t_encode = 0.0
     for item in items:
         t0 = time.perf_counter()

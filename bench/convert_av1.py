@@ -54,7 +54,7 @@ print(json.dumps({"seconds": time.perf_counter() - t0, "manifest": result.manife
 _PRELOAD_CHILD = """
 import sys, time
 from pathlib import Path
-from smartpretrain.convert.argoverse1.city_map import preload_city_maps
+from smartpretrain.convert.argoverse1.map_cache import preload_city_maps
 t0 = time.perf_counter()
 preload_city_maps(Path(sys.argv[1]))
 print(time.perf_counter() - t0)
@@ -93,7 +93,7 @@ def make_config(map_dir: Path, tracks: str, shard_size: int):
 
 
 def measure(name: str, items: list[str], map_dir: Path, repeats: int) -> dict:
-    from smartpretrain.convert.argoverse1.city_map import load_city_map
+    from smartpretrain.convert.argoverse1.map_cache import load_city_map
     from smartpretrain.convert.argoverse1.write import CITY_MAP_FILES
 
     config = make_config(map_dir, "complete", 16)

@@ -8,6 +8,7 @@ vectorized, in `build`, so every dataset gets the same map contract.
 from __future__ import annotations
 
 import numpy as np
+from smartpretrain.convert.bounds import check_map_points
 from smartpretrain.convert.geometry import resample_polylines
 from smartpretrain.schema import EdgeType, PolylineType
 
@@ -102,6 +103,8 @@ class MapBuilder:
             raw = self._points[0]
         else:
             raw = np.concatenate(self._points) if self._points else np.zeros((0, 3))
+        source_ids = self._attrs["polyline_source_id"]
+        check_map_points(raw, offsets, np.concatenate(source_ids) if source_ids else np.zeros(0, np.int64), origin)
         points, new_offsets = resample_polylines(raw, offsets, spacing, tolerance)
         np.subtract(points, origin, out=points)  # resample_polylines returns a new array: ours to change
         out: dict[str, np.ndarray] = {

@@ -24,9 +24,10 @@ from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
+from smartpretrain.convert.bounds import check_coordinates
 from smartpretrain.convert.card import build_card
 from smartpretrain.convert.config import ConvertConfig, config_differences
-from smartpretrain.convert.datasets import NativeFormat, get_format
+from smartpretrain.convert.datasets import get_dataset
 from smartpretrain.convert.errors import OutputConflict, SkipScenario
 from smartpretrain.convert.inputs import (
     InputRef,
@@ -37,7 +38,9 @@ from smartpretrain.convert.inputs import (
     read_stats,
     write_stats,
 )
+from smartpretrain.convert.item_names import NON_UTF8_DETAIL, NON_UTF8_REASON, printable_items
 from smartpretrain.convert.parent_watch import exit_if_orphaned, watch_parent
+from smartpretrain.convert.plugin import DatasetPlugin
 from smartpretrain.convert.tracks import TrackStats
 from smartpretrain.schema import AgentType, ValidationError, encode, validate
 from smartpretrain.schema.manifest import MANIFEST_FORMAT, MANIFEST_NAME, SKIPPED_NAME, member_name
@@ -67,6 +70,8 @@ class ShardTask:
     # Content and stat entries of the inputs every shard shares (AV1: the city maps), computed once per run.
     shared_content: tuple[list, ...] = ()
     shared_stats: tuple[list, ...] = ()
+    # Items named in bytes that are not UTF-8 (shown escaped): reported as skipped, never read (item_names.py).
+    unreadable: frozenset[str] = frozenset()
 
 
 def plan_shards(items: list[str | Path], shard_size: int) -> list[tuple[int, tuple[str, ...]]]:
@@ -80,15 +85,17 @@ def inputs_digest(items: tuple[str, ...]) -> str:
     return hashlib.sha256("\n".join(Path(i).name for i in items).encode()).hexdigest()[:16]
 
 
-def shard_inputs(fmt: NativeFormat, items: tuple[str, ...]) -> list[InputRef]:
+def shard_inputs(fmt: DatasetPlugin, items: tuple[str, ...], unreadable: frozenset[str] = frozenset()
+                 ) -> list[InputRef]:
     """The source files a shard's items read, one ref per file in item order (the shared ones not included)."""
-    return merge_refs(ref for item in items for ref in fmt.inputs(item))
+    return merge_refs(ref for item in items if item not in unreadable for ref in fmt.inputs(item))
 
 
 def convert_shard(task: ShardTask) -> dict:
     """Convert one slice of inputs into one shard; every input ends up written or in `skipped`."""
-    fmt = get_format(task.config.dataset)
-    inputs, input_stats = fingerprint(shard_inputs(fmt, task.items))  # before reading: a later edit is caught
+    fmt = get_dataset(task.config.dataset)
+    # Before reading: a later edit is caught.
+    inputs, input_stats = fingerprint(shard_inputs(fmt, task.items, task.unreadable))
     members: list[tuple[str, bytes]] = []
     skipped: list[dict] = []
     stats = TrackStats()
@@ -96,8 +103,12 @@ def convert_shard(task: ShardTask) -> dict:
     keys: set[str] = set()
     for item in task.items:
         exit_if_orphaned()
+        if item in task.unreadable:
+            skipped.append({"file": item, "reason": NON_UTF8_REASON, "detail": NON_UTF8_DETAIL})
+            continue
         try:
             scenario, scenario_stats = fmt.read(item, task.split, task.config)
+            check_coordinates(scenario, item)
             validate(scenario)
             key = shard_key(scenario.dataset, task.split, scenario.scenario_id)
             if key in keys:
@@ -143,7 +154,8 @@ def convert_shard(task: ShardTask) -> dict:
 
 
 def load_done_record(out_dir: Path, index: int, config: ConvertConfig, items: tuple[str, ...],
-                     shared: SharedInputs | None = None) -> tuple[dict | None, str | None]:
+                     shared: SharedInputs | None = None, unreadable: frozenset[str] = frozenset()
+                     ) -> tuple[dict | None, str | None]:
     """(the record of a finished shard, None) or (None, why it must be written again; None when it is just missing).
 
     Refuses (OutputConflict) a folder made with another config or from other source scenarios; a shard whose tar
@@ -171,7 +183,8 @@ def load_done_record(out_dir: Path, index: int, config: ConvertConfig, items: tu
     if "inputs" not in record:
         return None, "its record predates input checksums, so its inputs cannot be checked"
     cached = read_stats(out_dir, record["shard"])
-    changed, now = changed_input(shard_inputs(get_format(config.dataset), items), record["inputs"], cached, shared)
+    refs = shard_inputs(get_dataset(config.dataset), items, unreadable)
+    changed, now = changed_input(refs, record["inputs"], cached, shared)
     if changed is not None:
         return None, f"its input {changed} changed since it was written"
     if now != cached:  # same content under a new mtime (touched, copied): remember, so the next run need not read
@@ -242,9 +255,11 @@ class ConversionResult:
     # Shards a previous run had finished that were written again, and why (e.g. "shard-000003.tar: its input
     # <id>/scenario_<id>.parquet changed since it was written").
     stale: list[str] = field(default_factory=list)
+    # Every skip of the shards present (as in skipped.jsonl), for what the CLI says after the run.
+    skipped: list[dict] = field(default_factory=list)
 
 
-def _worker_context(dataset: str) -> multiprocessing.context.BaseContext:
+def _worker_context(plugin: DatasetPlugin) -> multiprocessing.context.BaseContext:
     """fork where it is safe (fastest: workers start warm); forkserver once polars is loaded in this process.
 
     polars' thread pool does not survive a fork of a process that has used it, and a forked child can hang (seen
@@ -254,7 +269,7 @@ def _worker_context(dataset: str) -> multiprocessing.context.BaseContext:
     if "polars" not in sys.modules and "fork" in multiprocessing.get_all_start_methods():
         return multiprocessing.get_context("fork")
     context = multiprocessing.get_context("forkserver")
-    context.set_forkserver_preload(["pandas", "smartpretrain.convert.writer", f"smartpretrain.convert.{dataset}.read"])
+    context.set_forkserver_preload(["pandas", "smartpretrain.convert.writer", *plugin.preload_modules()])
     return context
 
 
@@ -262,10 +277,10 @@ def _run(tasks: list[ShardTask], workers: int) -> Iterator[dict]:
     if workers <= 1 or len(tasks) <= 1:
         yield from map(convert_shard, tasks)
         return
-    prepare = get_format(tasks[0].config.dataset).prepare
-    if prepare is not None:
-        prepare(tasks[0].config)
-    context = _worker_context(tasks[0].config.dataset)
+    plugin = get_dataset(tasks[0].config.dataset)
+    if plugin.prepare is not None:
+        plugin.prepare(tasks[0].config)
+    context = _worker_context(plugin)
     with ProcessPoolExecutor(max_workers=workers, mp_context=context, initializer=watch_parent,
                              initargs=(os.getpid(),)) as pool:
         yield from pool.map(convert_shard, tasks, chunksize=1)
@@ -275,17 +290,19 @@ def convert_split(items: list[str | Path], out_dir: Path, split: str, config: Co
                   part: tuple[int, int] = (0, 1), progress: bool = True) -> ConversionResult:
     """Convert one split's scenario folders into `out_dir`, skipping shards a previous run finished."""
     out_dir.mkdir(parents=True, exist_ok=True)
-    plan = plan_shards(items, config.shard_size)
+    texts, unreadable = printable_items(items)
+    plan = plan_shards(texts, config.shard_size)
     part_index, parts = part
     mine = [(i, chunk) for i, chunk in plan if i % parts == part_index]
-    shared = SharedInputs(get_format(config.dataset).shared_inputs(config))
+    shared = SharedInputs(get_dataset(config.dataset).shared_inputs(config))
     # Finished shards are hashed again (cheap per shard, not for thousands): say so when there are many.
     with progress_bar(mine, desc=f"{config.dataset}/{split}: checking finished shards", unit="shard", leave=False,
                       disable=not progress or len(mine) < CHECK_BAR_FROM_SHARDS, dynamic_ncols=True) as checking:
-        checked = {i: load_done_record(out_dir, i, config, chunk, shared) for i, chunk in checking}
+        checked = {i: load_done_record(out_dir, i, config, chunk, shared, unreadable) for i, chunk in checking}
     done = {i: record for i, (record, _) in checked.items()}
     stale = [f"{shard_name(i)}: {why}" for i, (_, why) in checked.items() if why is not None]
-    todo = [ShardTask(i, chunk, str(out_dir), split, config) for i, chunk in mine if done[i] is None]
+    todo = [ShardTask(i, chunk, str(out_dir), split, config, unreadable=unreadable & frozenset(chunk))
+            for i, chunk in mine if done[i] is None]
     if todo and shared.refs:  # read once here, not once per shard in the workers
         todo = [replace(task, shared_content=tuple(shared.content), shared_stats=tuple(shared.stats))
                 for task in todo]
@@ -305,13 +322,13 @@ def convert_split(items: list[str | Path], out_dir: Path, split: str, config: Co
             bar.set_postfix(skipped=skipped_so_far, refresh=False)  # drawn by the update below
             bar.update(record["found"])
     # This run's shards are checked or new; the other parts' are checked once here.
-    all_records = [done[i] if i in done else load_done_record(out_dir, i, config, chunk, shared)[0]
+    all_records = [done[i] if i in done else load_done_record(out_dir, i, config, chunk, shared, unreadable)[0]
                    for i, chunk in plan]
     present = [r for r in all_records if r is not None]
     manifest = build_manifest(config.dataset, split, config, present, len(plan))
+    skipped = [{**s, "shard": r["shard"]} for r in present for s in r["skipped"]]
     if manifest["complete"]:
-        skipped_lines = [json.dumps({**s, "shard": r["shard"]}) for r in present for s in r["skipped"]]
-        atomic_write(out_dir / SKIPPED_NAME, "".join(line + "\n" for line in skipped_lines).encode())
+        atomic_write(out_dir / SKIPPED_NAME, "".join(json.dumps(s) + "\n" for s in skipped).encode())
         atomic_write(out_dir / MANIFEST_NAME, json.dumps(manifest, indent=2).encode())
     else:
         mine_records = [done[i] for i, _ in mine]
@@ -320,4 +337,4 @@ def convert_split(items: list[str | Path], out_dir: Path, split: str, config: Co
         part_manifest["part"] = {"index": part_index, "count": parts, "shards_in_split": len(plan)}
         atomic_write(out_dir / f"manifest.part-{part_index}-of-{parts}.json",
                       json.dumps(part_manifest, indent=2).encode())
-    return ConversionResult(out_dir, manifest, len(todo), reused, stale)
+    return ConversionResult(out_dir, manifest, len(todo), reused, stale, skipped)

@@ -6,10 +6,13 @@ The real layout is `<split>/data/<seq>.csv` (e.g. `train/data/1.csv`): the split
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from smartpretrain.convert.argoverse1.city_map import MAP_GLOB
-from smartpretrain.convert.config import ConvertConfig
 from smartpretrain.convert.inputs import InputRef
+
+if TYPE_CHECKING:
+    from smartpretrain.convert.config import ConvertConfig
 
 
 def _csvs(folder: Path) -> list[str]:
@@ -26,9 +29,10 @@ def item_inputs(item: str | Path) -> list[InputRef]:
 
 def shared_inputs(config: ConvertConfig) -> list[InputRef]:
     """The city maps every sequence may be cropped from: a map edited in place makes every shard stale."""
-    if not config.map_dir:
+    map_dir = config.option("map_dir")
+    if not map_dir:
         return []
-    return [InputRef(p.name, str(p)) for p in sorted(Path(config.map_dir).glob(MAP_GLOB)) if p.is_file()]
+    return [InputRef(p.name, str(p)) for p in sorted(Path(str(map_dir)).glob(MAP_GLOB)) if p.is_file()]
 
 
 def _split_name(folder: Path) -> str:

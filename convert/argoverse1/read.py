@@ -20,8 +20,9 @@ as the full file, and nothing about the future reaches a model through them:
 
 Roles: OBJECT_TYPE AV -> is_ego, AGENT -> is_focal (category FOCAL), OTHERS -> category UNSCORED; type UNKNOWN.
 Origin: the AGENT's position at the current step. Map: the city map's lanes whose bounding box lies within
-`config.map_radius_m` of any position of any track in the CSV up to the current step (so the map depends neither
-on `--tracks` nor on the future: a train/val file and the same file cut to its observed steps get the same map).
+`--map-radius` (the option `map_radius_m`) of any position of any track in the CSV up to the current step (so the
+map depends neither on `--tracks` nor on the future: a train/val file and the same file cut to its observed steps
+get the same map).
 """
 
 from __future__ import annotations
@@ -29,10 +30,12 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-from smartpretrain.convert.argoverse1.city_map import CityMap, MapFormatError, load_city_map, preload_city_maps
+from smartpretrain.convert.argoverse1.city_map import DEFAULT_MAP_RADIUS_M, CityMap, MapFormatError
+from smartpretrain.convert.argoverse1.map_cache import load_city_map
 from smartpretrain.convert.assemble import NativeTracks, assemble_scenario
+from smartpretrain.convert.bounds import check_positions
 from smartpretrain.convert.config import ConvertConfig
-from smartpretrain.convert.errors import SkipScenario
+from smartpretrain.convert.errors import SkipScenario, longer_than_horizon
 from smartpretrain.convert.gc_pause import gc_paused
 from smartpretrain.convert.map_builder import MapBuilder
 from smartpretrain.convert.tracks import TrackStats, select_tracks
@@ -45,7 +48,6 @@ OBSERVED_STEPS = 20
 """AV1 observes 20 sweeps (2 s) and predicts 30: the current step is 19 in train/val (50 steps) and test_obs (20)."""
 DT_RANGE = (0.6 * NATIVE_DT_S, 5.0 * NATIVE_DT_S)  # accepted median sweep interval, seconds (see module doc)
 HEADING_MIN_SPEED = 0.5  # m/s; below it a finite-difference heading is noise
-DEFAULT_MAP_RADIUS_M = 100.0
 _ROLES = ("AV", "AGENT", "OTHERS")
 
 
@@ -124,6 +126,59 @@ def _read_scenario(path: Path, split: str, config: ConvertConfig) -> tuple[Scena
     )
 
     frame = read_csv_table(path)
+    ts, x, y = _checked_columns(path, frame)
+    times, step, intervals = _steps(path, ts, config)
+    num_native, current_step = len(times), OBSERVED_STEPS - 1
+    codes = frame["TRACK_ID"].rank("dense").to_numpy().astype(np.int64) - 1  # tracks in id order
+    track_ids = frame["TRACK_ID"].unique().sort().to_list()
+    valid = _valid_steps(path, codes, step, len(track_ids), num_native)
+    is_ego, is_focal = _roles(path, frame, codes, len(track_ids))
+    focal = int(np.flatnonzero(is_focal)[0])
+    if not valid[focal, current_step]:
+        raise SkipScenario("AGENT not observed at the current step", f"{path}: step {current_step}")
+    cities = frame["CITY_NAME"].unique().to_list()
+    if len(cities) != 1:
+        raise SkipScenario("several cities", f"{path}: {', '.join(sorted(map(str, cities)))}")
+    city_name = str(cities[0])
+
+    # Dense [A, N] positions in the city frame, then the kept tracks relative to the origin.
+    xy = np.zeros((len(track_ids), num_native, 2))
+    xy[codes, step, 0] = x
+    xy[codes, step, 1] = y
+    origin = np.array([xy[focal, current_step, 0], xy[focal, current_step, 1], 0.0])
+    check_positions(xy - origin[:2], valid, track_ids, f"{path}: scenario {path.stem}")  # before the map crop
+    city = _city_map(path, city_name, config)
+
+    keep, stats = select_tracks(valid, is_ego | is_focal, config.track_filter)
+    kxy, kvalid = xy[keep], valid[keep]
+    velocity, heading, velocity_valid, heading_valid = derive_motion(kxy, kvalid, times)
+    category = np.where(is_focal, TrackCategory.FOCAL, TrackCategory.UNSCORED)
+    tracks = NativeTracks(track_id=[track_ids[i] for i in np.flatnonzero(keep)],
+                          agent_type=np.full(int(keep.sum()), AgentType.UNKNOWN), category=category[keep],
+                          is_ego=is_ego[keep], is_focal=is_focal[keep], valid=kvalid, position=kxy - origin[:2],
+                          heading=heading, velocity=velocity, heading_valid=heading_valid,
+                          velocity_valid=velocity_valid)
+
+    option = config.option("map_radius_m")
+    radius = DEFAULT_MAP_RADIUS_M if option is None else float(option)  # type: ignore[arg-type]
+    observed = step <= current_step
+    map_arrays, num_lanes = crop_map(city, np.stack([x[observed], y[observed]], axis=1), radius, origin, config)
+
+    scenario = assemble_scenario(
+        config, tracks, map_arrays, dataset=DATASET, source_version=SOURCE_VERSION, split=split,
+        scenario_id=path.stem, dt=NATIVE_DT_S, current_step=current_step, origin=origin,
+        field_sources={"position_z": FieldSource.ABSENT, "heading": FieldSource.DERIVED,
+                       "velocity": FieldSource.DERIVED, "size": FieldSource.ABSENT},
+        city=city_name, map_id=city.path.stem, start_timestamp_ns=int(round(float(times[0]) * 1e9)),
+        source_attributes={"timestamp_interval_median_s": f"{float(np.median(intervals)):.4f}",
+                           "timestamp_interval_max_s": f"{float(intervals.max()):.4f}",
+                           "map_radius_m": f"{radius:g}", "map_lanes": str(num_lanes)},
+    )
+    return scenario, stats
+
+
+def _checked_columns(path: Path, frame) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """TIMESTAMP, X, Y as arrays, once every value is finite and no id, role or city is empty."""
     ts = frame["TIMESTAMP"].to_numpy()
     x = frame["X"].to_numpy()
     y = frame["Y"].to_numpy()
@@ -133,7 +188,11 @@ def _read_scenario(path: Path, split: str, config: ConvertConfig) -> tuple[Scena
         raise SkipScenario("non-finite values", f"{path}: data row {row + 1} (and {int((~finite).sum()) - 1} more)")
     if frame["TRACK_ID"].null_count() or frame["OBJECT_TYPE"].null_count() or frame["CITY_NAME"].null_count():
         raise SkipScenario("csv missing values", f"{path}: empty TRACK_ID, OBJECT_TYPE or CITY_NAME")
+    return ts, x, y
 
+
+def _steps(path: Path, ts: np.ndarray, config: ConvertConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(the distinct timestamps, each row's step = its timestamp's rank, the intervals), checked (module doc)."""
     times, step = np.unique(ts, return_inverse=True)
     num_native = len(times)
     if num_native < OBSERVED_STEPS:
@@ -145,19 +204,22 @@ def _read_scenario(path: Path, split: str, config: ConvertConfig) -> tuple[Scena
         raise SkipScenario("timestamps not 10 Hz", f"{path}: median interval {median_dt:.4f} s between "
                            f"{num_native} distinct timestamps, expected ~{NATIVE_DT_S} s")
     if num_native > config.horizon:
-        raise SkipScenario("longer than horizon", f"{path}: {num_native} steps > --horizon {config.horizon}")
-    current_step = OBSERVED_STEPS - 1
+        raise longer_than_horizon(str(path), num_native, config.horizon)
+    return times, step, intervals
 
-    codes = frame["TRACK_ID"].rank("dense").to_numpy().astype(np.int64) - 1  # tracks in id order
-    track_ids = frame["TRACK_ID"].unique().sort().to_list()
-    num_tracks = len(track_ids)
+
+def _valid_steps(path: Path, codes: np.ndarray, step: np.ndarray, num_tracks: int, num_native: int) -> np.ndarray:
+    """[A, N] bool: where each track has a row; two rows of one track at one timestamp are refused."""
     flat = codes * num_native + step
     valid = np.zeros(num_tracks * num_native, dtype=bool)
     valid[flat] = True
     if int(valid.sum()) != len(flat):
         raise SkipScenario("duplicate states", f"{path}: a track has two rows with one TIMESTAMP")
-    valid = valid.reshape(num_tracks, num_native)
+    return valid.reshape(num_tracks, num_native)
 
+
+def _roles(path: Path, frame, codes: np.ndarray, num_tracks: int) -> tuple[np.ndarray, np.ndarray]:
+    """(is_ego, is_focal) per track from its first row's OBJECT_TYPE: one AGENT, at most one AV."""
     first_row = np.full(num_tracks, len(codes), dtype=np.int64)
     np.minimum.at(first_row, codes, np.arange(len(codes)))
     roles = frame["OBJECT_TYPE"].gather(first_row).to_list()
@@ -171,59 +233,19 @@ def _read_scenario(path: Path, split: str, config: ConvertConfig) -> tuple[Scena
     if is_focal.sum() > 1 or is_ego.sum() > 1:
         raise SkipScenario("several AGENT or AV tracks", f"{path}: {int(is_focal.sum())} AGENT, "
                            f"{int(is_ego.sum())} AV tracks")
-    focal = int(np.flatnonzero(is_focal)[0])
-    if not valid[focal, current_step]:
-        raise SkipScenario("AGENT not observed at the current step", f"{path}: step {current_step}")
-    cities = frame["CITY_NAME"].unique().to_list()
-    if len(cities) != 1:
-        raise SkipScenario("several cities", f"{path}: {', '.join(sorted(map(str, cities)))}")
-    city_name = str(cities[0])
+    return is_ego, is_focal
 
-    # Dense [A, N] positions in the city frame, then the kept tracks relative to the origin.
-    xy = np.zeros((num_tracks, num_native, 2))
-    xy[codes, step, 0] = x
-    xy[codes, step, 1] = y
-    origin = np.array([xy[focal, current_step, 0], xy[focal, current_step, 1], 0.0])
 
-    if config.map_dir is None:
+def _city_map(path: Path, city_name: str, config: ConvertConfig) -> CityMap:
+    """The parsed map of the sequence's city from `--map-dir` (cached per process)."""
+    map_dir = config.option("map_dir")
+    if map_dir is None:
         raise SkipScenario("no map for city", f"{path}: city {city_name}, and no --map-dir given")
     try:
-        city = load_city_map(Path(config.map_dir), city_name)
+        city = load_city_map(Path(str(map_dir)), city_name)
     except MapFormatError as exc:
         raise SkipScenario("malformed city map", str(exc)) from exc
     if city is None:
         raise SkipScenario("no map for city", f"{path}: no pruned_argoverse_{city_name}_*_vector_map.xml in "
-                           f"{config.map_dir}")
-
-    keep, stats = select_tracks(valid, is_ego | is_focal, config.track_filter)
-    kxy, kvalid = xy[keep], valid[keep]
-    velocity, heading, velocity_valid, heading_valid = derive_motion(kxy, kvalid, times)
-    category = np.where(is_focal, TrackCategory.FOCAL, TrackCategory.UNSCORED)
-    num_kept = int(keep.sum())
-    tracks = NativeTracks(track_id=[track_ids[i] for i in np.flatnonzero(keep)],
-                          agent_type=np.full(num_kept, AgentType.UNKNOWN), category=category[keep],
-                          is_ego=is_ego[keep], is_focal=is_focal[keep], valid=kvalid, position=kxy - origin[:2],
-                          heading=heading, velocity=velocity, heading_valid=heading_valid,
-                          velocity_valid=velocity_valid)
-
-    radius = DEFAULT_MAP_RADIUS_M if config.map_radius_m is None else config.map_radius_m
-    observed = step <= current_step
-    map_arrays, num_lanes = crop_map(city, np.stack([x[observed], y[observed]], axis=1), radius, origin, config)
-
-    scenario = assemble_scenario(
-        config, tracks, map_arrays, dataset=DATASET, source_version=SOURCE_VERSION, split=split,
-        scenario_id=path.stem, dt=NATIVE_DT_S, current_step=current_step, origin=origin,
-        field_sources={"position_z": FieldSource.ABSENT, "heading": FieldSource.DERIVED,
-                       "velocity": FieldSource.DERIVED, "size": FieldSource.ABSENT},
-        city=city_name, map_id=city.path.stem, start_timestamp_ns=int(round(float(times[0]) * 1e9)),
-        source_attributes={"timestamp_interval_median_s": f"{median_dt:.4f}",
-                           "timestamp_interval_max_s": f"{float(intervals.max()):.4f}",
-                           "map_radius_m": f"{radius:g}", "map_lanes": str(num_lanes)},
-    )
-    return scenario, stats
-
-
-def prepare(config: ConvertConfig) -> None:
-    """Parse every city map once in the parent before workers fork (cities in parallel), so they inherit them."""
-    if config.map_dir:
-        preload_city_maps(Path(config.map_dir))
+                           f"{map_dir}")
+    return city

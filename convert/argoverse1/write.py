@@ -28,7 +28,8 @@ from pathlib import Path
 
 import numpy as np
 import polars as pl
-from smartpretrain.convert.argoverse1.city_map import CityMap, parse_city_map
+from smartpretrain.convert.argoverse1.city_map import CityMap
+from smartpretrain.convert.argoverse1.map_xml import parse_city_map
 from smartpretrain.convert.argoverse1.read import OBSERVED_STEPS
 from smartpretrain.convert.sample import Scene, scenario_seed, simulate_scene
 from smartpretrain.schema import EdgeType

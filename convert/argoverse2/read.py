@@ -20,7 +20,7 @@ import pyarrow.parquet as pq
 from smartpretrain.convert.argoverse2.discover import NATIVE_SUFFIXES, scenario_files
 from smartpretrain.convert.assemble import NativeTracks, assemble_scenario, wrap_angle
 from smartpretrain.convert.config import ConvertConfig
-from smartpretrain.convert.errors import SkipScenario
+from smartpretrain.convert.errors import SkipScenario, longer_than_horizon
 from smartpretrain.convert.gc_pause import gc_paused
 from smartpretrain.convert.map_builder import MapBuilder
 from smartpretrain.convert.tracks import TrackStats, select_tracks
@@ -194,16 +194,9 @@ def _read_scenario(scenario_dir: Path, split: str, config: ConvertConfig) -> tup
                            f"found {', '.join(found) or 'neither'}")
     table = _read_table(parquet_path)
     map_data = _read_map_json(map_path)
-
     scalars = _scalars(table)
     scenario_id = str(scalars["scenario_id"])
-    num_timestamps = int(scalars["num_timestamps"])
-    start_ns, end_ns = float(scalars["start_timestamp"]), float(scalars["end_timestamp"])
-    if num_timestamps < 2:
-        raise SkipScenario("too few timestamps", f"{parquet_path}: num_timestamps={num_timestamps}")
-    dt = (end_ns - start_ns) / (num_timestamps - 1) / 1e9
-    if abs(dt - NATIVE_DT_S) > DT_TOLERANCE * NATIVE_DT_S:
-        raise SkipScenario("timestamps not 10 Hz", f"{parquet_path}: scenario {scenario_id} has dt={dt:.6f} s")
+    num_timestamps = _checked_timing(parquet_path, scalars)
 
     track_codes = pc.dictionary_encode(table.column("track_id")).combine_chunks()
     track_ids = track_codes.dictionary.to_pylist()
@@ -217,44 +210,17 @@ def _read_scenario(scenario_dir: Path, split: str, config: ConvertConfig) -> tup
         row = int(np.flatnonzero(bad)[0])
         raise SkipScenario("non-finite values", f"{parquet_path}: scenario {scenario_id}, track "
                            f"{track_ids[row_track[row]]}, step {int(step[row])} (and {int(bad.sum()) - 1} more)")
-    if step.min() < 0 or step.max() >= num_timestamps:
-        raise SkipScenario("timestep out of range", f"{parquet_path}: steps {step.min()}..{step.max()} "
-                           f"with num_timestamps={num_timestamps}")
-    if not observed.any():
-        raise SkipScenario("no observed steps", str(parquet_path))
-    current_step = int(step[observed].max())
-    num_native = num_timestamps if (~observed).any() else current_step + 1
-    if num_native > config.horizon:
-        raise SkipScenario("longer than horizon", f"{parquet_path}: {num_native} steps > --horizon {config.horizon}")
-
-    num_tracks = len(track_ids)
-    flat = row_track.astype(np.int64) * num_native + step
-    valid = np.zeros(num_tracks * num_native, dtype=bool)
-    valid[flat] = True
-    if int(valid.sum()) != len(flat):  # fewer cells than rows: some track has two rows for one step
-        raise SkipScenario("duplicate states", f"{parquet_path}: a track has two rows for one timestep")
-    valid = valid.reshape(num_tracks, num_native)
+    current_step, num_native = _native_steps(parquet_path, step, observed, num_timestamps, config)
+    valid = _valid_steps(parquet_path, row_track, step, len(track_ids), num_native)
 
     focal_id = str(scalars["focal_track_id"])
     if focal_id not in track_ids:
         raise SkipScenario("focal track missing", f"{parquet_path}: focal_track_id {focal_id} not among tracks")
     focal = track_ids.index(focal_id)
-    is_focal = np.zeros(num_tracks, dtype=bool)
+    is_focal = np.zeros(len(track_ids), dtype=bool)
     is_focal[focal] = True
     is_ego = np.array([t == EGO_TRACK_ID for t in track_ids])
-
-
-    # Per-track attributes from each track's first row.
-    first_row = np.full(num_tracks, len(row_track), dtype=np.int64)
-    np.minimum.at(first_row, row_track, np.arange(len(row_track)))
-    type_names = table.column("object_type").take(pa.array(first_row)).to_pylist()
-    try:
-        agent_type = np.array([_AGENT_TYPES[t] for t in type_names], dtype=np.uint8)
-    except KeyError as exc:
-        raise SkipScenario("unknown object_type", f"{parquet_path}: {exc}") from exc
-    category = table.column("object_category").to_numpy()[first_row]
-    if category.min() < 0 or category.max() > max(TrackCategory):
-        raise SkipScenario("unknown object_category", f"{parquet_path}: {sorted(set(category.tolist()))}")
+    agent_type, category = _track_attributes(parquet_path, table, row_track, len(track_ids))
     # Focal, AV and scored tracks stay whatever their length: they are what AV2 scores.
     keep, stats = select_tracks(valid, is_focal | is_ego | (category == TrackCategory.SCORED), config.track_filter)
 
@@ -263,20 +229,7 @@ def _read_scenario(scenario_dir: Path, split: str, config: ConvertConfig) -> tup
         raise SkipScenario("focal track not observed at the current step", str(parquet_path))
     r = int(np.flatnonzero(focal_rows)[0])
     origin = np.array([columns["position_x"][r], columns["position_y"][r], 0.0])
-
-    # Dense [A, N] arrays of the kept tracks over the native steps, from their rows.
-    new_index = np.cumsum(keep) - 1
-    rows = keep[row_track]
-    a, t = new_index[row_track[rows]], step[rows]
-    num_kept = int(keep.sum())
-    position = np.zeros((num_kept, num_native, 2))
-    position[a, t, 0] = columns["position_x"][rows] - origin[0]
-    position[a, t, 1] = columns["position_y"][rows] - origin[1]
-    heading = np.zeros((num_kept, num_native))
-    heading[a, t] = wrap_angle(columns["heading"][rows])
-    velocity = np.zeros((num_kept, num_native, 2))
-    velocity[a, t, 0] = columns["velocity_x"][rows]
-    velocity[a, t, 1] = columns["velocity_y"][rows]
+    position, heading, velocity = _dense_states(columns, keep, row_track, step, num_native, origin)
     tracks = NativeTracks(track_id=[track_ids[i] for i in np.flatnonzero(keep)], agent_type=agent_type[keep],
                           category=category[keep], is_ego=is_ego[keep], is_focal=is_focal[keep], valid=valid[keep],
                           position=position, heading=heading, velocity=velocity)
@@ -292,6 +245,81 @@ def _read_scenario(scenario_dir: Path, split: str, config: ConvertConfig) -> tup
         scenario_id=scenario_id, dt=NATIVE_DT_S, current_step=current_step, origin=origin,
         field_sources={"position_z": FieldSource.ABSENT, "heading": FieldSource.SOURCE,
                        "velocity": FieldSource.SOURCE, "size": FieldSource.ABSENT},
-        city=str(scalars["city"]), map_id=map_id, start_timestamp_ns=int(round(start_ns)), source_attributes=attributes,
+        city=str(scalars["city"]), map_id=map_id, start_timestamp_ns=int(round(float(scalars["start_timestamp"]))),
+        source_attributes=attributes,
     )
     return scenario, stats
+
+
+def _checked_timing(parquet_path: Path, scalars: dict) -> int:
+    """num_timestamps, once the start and end timestamps say 10 Hz."""
+    num_timestamps = int(scalars["num_timestamps"])
+    start_ns, end_ns = float(scalars["start_timestamp"]), float(scalars["end_timestamp"])
+    if num_timestamps < 2:
+        raise SkipScenario("too few timestamps", f"{parquet_path}: num_timestamps={num_timestamps}")
+    dt = (end_ns - start_ns) / (num_timestamps - 1) / 1e9
+    if abs(dt - NATIVE_DT_S) > DT_TOLERANCE * NATIVE_DT_S:
+        raise SkipScenario("timestamps not 10 Hz", f"{parquet_path}: scenario {scalars['scenario_id']} has "
+                           f"dt={dt:.6f} s")
+    return num_timestamps
+
+
+def _native_steps(parquet_path: Path, step: np.ndarray, observed: np.ndarray, num_timestamps: int,
+                  config: ConvertConfig) -> tuple[int, int]:
+    """(current step = the last observed one, native length: num_timestamps, or only the observed steps in the
+    test split)."""
+    if step.min() < 0 or step.max() >= num_timestamps:
+        raise SkipScenario("timestep out of range", f"{parquet_path}: steps {step.min()}..{step.max()} "
+                           f"with num_timestamps={num_timestamps}")
+    if not observed.any():
+        raise SkipScenario("no observed steps", str(parquet_path))
+    current_step = int(step[observed].max())
+    num_native = num_timestamps if (~observed).any() else current_step + 1
+    if num_native > config.horizon:
+        raise longer_than_horizon(str(parquet_path), num_native, config.horizon)
+    return current_step, num_native
+
+
+def _valid_steps(parquet_path: Path, row_track: np.ndarray, step: np.ndarray, num_tracks: int,
+                 num_native: int) -> np.ndarray:
+    """[A, N] bool: where each track has a row; two rows of one track at one step are refused."""
+    flat = row_track.astype(np.int64) * num_native + step
+    valid = np.zeros(num_tracks * num_native, dtype=bool)
+    valid[flat] = True
+    if int(valid.sum()) != len(flat):  # fewer cells than rows: some track has two rows for one step
+        raise SkipScenario("duplicate states", f"{parquet_path}: a track has two rows for one timestep")
+    return valid.reshape(num_tracks, num_native)
+
+
+def _track_attributes(parquet_path: Path, table: pa.Table, row_track: np.ndarray, num_tracks: int
+                      ) -> tuple[np.ndarray, np.ndarray]:
+    """(agent type, category) per track, from each track's first row."""
+    first_row = np.full(num_tracks, len(row_track), dtype=np.int64)
+    np.minimum.at(first_row, row_track, np.arange(len(row_track)))
+    type_names = table.column("object_type").take(pa.array(first_row)).to_pylist()
+    try:
+        agent_type = np.array([_AGENT_TYPES[t] for t in type_names], dtype=np.uint8)
+    except KeyError as exc:
+        raise SkipScenario("unknown object_type", f"{parquet_path}: {exc}") from exc
+    category = table.column("object_category").to_numpy()[first_row]
+    if category.min() < 0 or category.max() > max(TrackCategory):
+        raise SkipScenario("unknown object_category", f"{parquet_path}: {sorted(set(category.tolist()))}")
+    return agent_type, category
+
+
+def _dense_states(columns: dict[str, np.ndarray], keep: np.ndarray, row_track: np.ndarray, step: np.ndarray,
+                  num_native: int, origin: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Dense [A, N] position (relative to the origin), heading and velocity of the kept tracks, from their rows."""
+    new_index = np.cumsum(keep) - 1
+    rows = keep[row_track]
+    a, t = new_index[row_track[rows]], step[rows]
+    num_kept = int(keep.sum())
+    position = np.zeros((num_kept, num_native, 2))
+    position[a, t, 0] = columns["position_x"][rows] - origin[0]
+    position[a, t, 1] = columns["position_y"][rows] - origin[1]
+    heading = np.zeros((num_kept, num_native))
+    heading[a, t] = wrap_angle(columns["heading"][rows])
+    velocity = np.zeros((num_kept, num_native, 2))
+    velocity[a, t, 0] = columns["velocity_x"][rows]
+    velocity[a, t, 1] = columns["velocity_y"][rows]
+    return position, heading, velocity

@@ -24,7 +24,7 @@ import numpy as np
 from google.protobuf.message import DecodeError
 from smartpretrain.convert.assemble import NativeTracks, assemble_scenario, wrap_angle
 from smartpretrain.convert.config import ConvertConfig
-from smartpretrain.convert.errors import SkipScenario
+from smartpretrain.convert.errors import SkipScenario, longer_than_horizon
 from smartpretrain.convert.gc_pause import gc_paused
 from smartpretrain.convert.tracks import TrackStats, select_tracks
 from smartpretrain.convert.waymo.discover import EMPTY_FILE, parse_item
@@ -96,20 +96,7 @@ def scenario_from_proto(data: bytes, split: str, config: ConvertConfig, where: s
     """The conversion proper, from a record's bytes (the reader above adds the framing)."""
     proto = _parse(data, where)
     sid = proto.scenario_id or where
-    timestamps = np.array(proto.timestamps_seconds, dtype=np.float64)
-    num_steps = len(timestamps)
-    if num_steps < 2:
-        raise SkipScenario("too few timestamps", f"{where}: scenario {sid} has {num_steps}")
-    if not np.isfinite(timestamps).all() or np.abs(np.diff(timestamps) - NATIVE_DT_S).max() > DT_TOLERANCE_S:
-        raise SkipScenario("timestamps not 10 Hz", f"{where}: scenario {sid} steps "
-                           f"{np.diff(timestamps).min():.5f}..{np.diff(timestamps).max():.5f} s")
-    current = int(proto.current_time_index)
-    if not 0 <= current < num_steps:
-        raise SkipScenario("current step out of range", f"{where}: current_time_index {current}, {num_steps} steps")
-    if num_steps > config.horizon:
-        raise SkipScenario("longer than horizon", f"{where}: {num_steps} steps > --horizon {config.horizon}")
-    if not proto.tracks:
-        raise SkipScenario("empty scenario", f"{where}: scenario {sid} has no tracks")
+    num_steps, current = _checked_steps(proto, sid, where, config)
     buf_np = np.concatenate([np.frombuffer(data, dtype=np.uint8), np.zeros(64, dtype=np.uint8)])  # gathers may overrun
     try:
         track_pos, feature_pos, signal_pos = locate(data)
@@ -130,27 +117,13 @@ def scenario_from_proto(data: bytes, split: str, config: ConvertConfig, where: s
             raise SkipScenario("non-finite values", f"{where}: track {proto.tracks[a].id} step {t} {name}")
     origin = np.array([s["center_x"][sdc, current], s["center_y"][sdc, current], s["center_z"][sdc, current]])
 
-    track_ids = [t.id for t in proto.tracks]
-    is_ego = np.zeros(num_tracks, dtype=bool)
-    is_ego[sdc] = True
-    category = np.full(num_tracks, TrackCategory.UNSCORED, dtype=np.uint8)
-    difficulty = np.zeros(num_tracks, dtype=np.uint8)
-    for required in proto.tracks_to_predict:
-        if not 0 <= required.track_index < num_tracks:
-            raise SkipScenario("tracks_to_predict out of range", f"{where}: index {required.track_index}")
-        category[required.track_index] = TrackCategory.SCORED
-        difficulty[required.track_index] = required.difficulty
-    interest_ids = set(proto.objects_of_interest)
-    is_interest = np.array([t in interest_ids for t in track_ids], dtype=bool)
-    types = np.array([t.object_type for t in proto.tracks], dtype=np.int64)
-    agent_type = np.where((types >= 0) & (types < len(_AGENT_TYPES)), _AGENT_TYPES[np.clip(types, 0, 4)],
-                          AgentType.UNKNOWN).astype(np.uint8)
-
+    roles = _roles(proto, where, sdc)
     # The sdc and the tracks to predict stay whatever their length: they are what WOMD scores.
-    keep, stats = select_tracks(valid, is_ego | (category == TrackCategory.SCORED), config.track_filter)
+    keep, stats = select_tracks(valid, roles["is_ego"] | (roles["category"] == TrackCategory.SCORED),
+                                config.track_filter)
     tracks = NativeTracks(
-        track_id=[str(track_ids[i]) for i in np.flatnonzero(keep)], agent_type=agent_type[keep],
-        category=category[keep], is_ego=is_ego[keep], is_interest=is_interest[keep], difficulty=difficulty[keep],
+        track_id=[str(proto.tracks[i].id) for i in np.flatnonzero(keep)],
+        **{name: values[keep] for name, values in roles.items()},
         valid=valid[keep], heading=wrap_angle(s["heading"][keep]),
         position=np.stack([s["center_x"][keep] - origin[0], s["center_y"][keep] - origin[1],
                            s["center_z"][keep] - origin[2]], axis=-1),
@@ -174,3 +147,43 @@ def scenario_from_proto(data: bytes, split: str, config: ConvertConfig, where: s
         signal_state=signal_state,
     )
     return scenario, stats
+
+
+def _checked_steps(proto: scenario_pb2.Scenario, sid: str, where: str, config: ConvertConfig) -> tuple[int, int]:
+    """(native steps, current step), once the timestamps say 10 Hz and the scenario fits the horizon."""
+    timestamps = np.array(proto.timestamps_seconds, dtype=np.float64)
+    num_steps = len(timestamps)
+    if num_steps < 2:
+        raise SkipScenario("too few timestamps", f"{where}: scenario {sid} has {num_steps}")
+    if not np.isfinite(timestamps).all() or np.abs(np.diff(timestamps) - NATIVE_DT_S).max() > DT_TOLERANCE_S:
+        raise SkipScenario("timestamps not 10 Hz", f"{where}: scenario {sid} steps "
+                           f"{np.diff(timestamps).min():.5f}..{np.diff(timestamps).max():.5f} s")
+    current = int(proto.current_time_index)
+    if not 0 <= current < num_steps:
+        raise SkipScenario("current step out of range", f"{where}: current_time_index {current}, {num_steps} steps")
+    if num_steps > config.horizon:
+        raise longer_than_horizon(where, num_steps, config.horizon)
+    if not proto.tracks:
+        raise SkipScenario("empty scenario", f"{where}: scenario {sid} has no tracks")
+    return num_steps, current
+
+
+def _roles(proto: scenario_pb2.Scenario, where: str, sdc: int) -> dict[str, np.ndarray]:
+    """Per track (module doc): is_ego, category (SCORED for tracks_to_predict), difficulty, is_interest, type."""
+    num_tracks = len(proto.tracks)
+    is_ego = np.zeros(num_tracks, dtype=bool)
+    is_ego[sdc] = True
+    category = np.full(num_tracks, TrackCategory.UNSCORED, dtype=np.uint8)
+    difficulty = np.zeros(num_tracks, dtype=np.uint8)
+    for required in proto.tracks_to_predict:
+        if not 0 <= required.track_index < num_tracks:
+            raise SkipScenario("tracks_to_predict out of range", f"{where}: index {required.track_index}")
+        category[required.track_index] = TrackCategory.SCORED
+        difficulty[required.track_index] = required.difficulty
+    interest_ids = set(proto.objects_of_interest)
+    is_interest = np.array([t.id in interest_ids for t in proto.tracks], dtype=bool)
+    types = np.array([t.object_type for t in proto.tracks], dtype=np.int64)
+    agent_type = np.where((types >= 0) & (types < len(_AGENT_TYPES)), _AGENT_TYPES[np.clip(types, 0, 4)],
+                          AgentType.UNKNOWN).astype(np.uint8)
+    return {"agent_type": agent_type, "category": category, "is_ego": is_ego, "is_interest": is_interest,
+            "difficulty": difficulty}

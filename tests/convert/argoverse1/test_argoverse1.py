@@ -21,14 +21,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from smartpretrain.convert.argoverse1 import city_map as city_map_module
-from smartpretrain.convert.argoverse1.city_map import (
-    MapFormatError,
-    map_fingerprint,
-    parse_city_map,
-    parse_city_map_streaming,
-)
+from smartpretrain.convert.argoverse1 import map_cache
+from smartpretrain.convert.argoverse1 import map_xml as map_xml_module
+from smartpretrain.convert.argoverse1.city_map import MapFormatError, map_fingerprint
 from smartpretrain.convert.argoverse1.discover import discover
+from smartpretrain.convert.argoverse1.map_xml import parse_city_map, parse_city_map_streaming
 from smartpretrain.convert.argoverse1.read import OBSERVED_STEPS, derive_motion, read_scenario
 from smartpretrain.convert.argoverse1.write import (
     CITY_MAP_FILES,
@@ -278,7 +275,7 @@ def assert_same_map(a, b) -> None:
 def test_fast_parser_equals_the_streaming_parser(sample: Path, tmp_path: Path) -> None:
     lattice = write_lattice_maps(tmp_path / "lattice", size_m=1000.0)
     for path in [sample / "maps" / n for n in CITY_MAP_FILES.values()] + sorted(lattice.glob("*.xml")):
-        assert city_map_module._parse_fast(path.read_bytes()) is not None  # the fast path itself is tested
+        assert map_xml_module._parse_fast(path.read_bytes()) is not None  # the fast path itself is tested
         assert_same_map(parse_city_map(path, "MIA"), parse_city_map_streaming(path, "MIA"))
 
 
@@ -299,7 +296,7 @@ def test_other_layouts_go_to_the_streaming_parser(tmp_path: Path, variant: str) 
         way = way.replace('<nd ref="0"/>', '<nd ref="0"/><node id="5" x="1" y="1"/>')
     path = tmp_path / "m.xml"
     path.write_text(f'<?xml version="1.0"?>\n<ArgoverseVectorMap>\n{nodes}\n{way}\n</ArgoverseVectorMap>\n')
-    assert city_map_module._parse_fast(path.read_bytes()) is None
+    assert map_xml_module._parse_fast(path.read_bytes()) is None
     parsed = parse_city_map(path)
     assert_same_map(parsed, parse_city_map_streaming(path))
     assert parsed.lane_ids.tolist() == [2] and parsed.turn_direction.tolist() == [1]
@@ -308,7 +305,8 @@ def test_other_layouts_go_to_the_streaming_parser(tmp_path: Path, variant: str) 
 _PRELOAD = """
 import json, sys
 from pathlib import Path
-from smartpretrain.convert.argoverse1 import city_map as m
+from smartpretrain.convert.argoverse1 import map_cache as m
+from smartpretrain.convert.argoverse1.map_xml import parse_city_map
 maps = Path(sys.argv[1])
 m.preload_city_maps(maps)
 out = {}
@@ -317,7 +315,7 @@ for path in sorted(maps.glob(m.MAP_GLOB)):
     if isinstance(got, m.MapFormatError):
         out[path.name] = "error: " + str(got)
         continue
-    want = m.parse_city_map(path, m._city_of(path))
+    want = parse_city_map(path, m._city_of(path))
     out[path.name] = [bool(m.np.array_equal(getattr(got, f), getattr(want, f))) for f in
                       ("lane_ids", "points", "offsets", "link_target", "bbox", "turn_direction")] + [
                       got.city == want.city, got.path == want.path,
@@ -343,7 +341,7 @@ def test_parallel_preload_gives_the_parsed_maps(sample: Path, tmp_path: Path) ->
 
 def test_map_bytes_round_trip(sample: Path) -> None:
     parsed = parse_city_map(sample / "maps" / CITY_MAP_FILES["PIT"], "PIT")
-    assert_same_map(city_map_module._map_from_bytes(city_map_module._map_to_bytes(parsed)), parsed)
+    assert_same_map(map_cache._map_from_bytes(map_cache._map_to_bytes(parsed)), parsed)
 
 
 def test_crop_keeps_every_lane_in_reach_with_its_links(sample: Path) -> None:
