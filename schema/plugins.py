@@ -86,9 +86,10 @@ class PluginRegistry(Generic[P]):
         return iter(self.plugins())
 
     def _scan(self) -> None:
+        """Find every plug-in once; a scan that failed (a broken package) fails again on the next call instead of
+        leaving a partial list that looks whole."""
         if self._scanned:
             return
-        self._scanned = True
         for module_name in self._builtin_modules():
             module = importlib.import_module(module_name)
             plugin = getattr(module, self.attribute, None)
@@ -96,6 +97,7 @@ class PluginRegistry(Generic[P]):
                 self.register(plugin, f"built-in {module_name}")
         for entry in entry_points(group=self.group):
             self.register(self._load_entry(entry), _entry_origin(entry))
+        self._scanned = True
 
     def _builtin_modules(self) -> list[str]:
         package = importlib.import_module(self.builtin_package)

@@ -86,5 +86,9 @@ def test_a_broken_or_wrong_plugin_is_named(site: Path) -> None:
     with pytest.raises(PluginError, match=r"sp.test.broken:bad = thirdparty:X of thirdparty 1.0 failed to load: "
                                           r"ImportError: needs libfoo"):
         registry("sp.test.broken").names()
+    broken = registry("sp.test.broken")
+    for _ in range(2):  # the second call fails the same way: no partial list that looks whole
+        with pytest.raises(PluginError, match="failed to load"):
+            broken.names()
     with pytest.raises(PluginError, match="thing plug-in from registered in code is a str, not a Thing"):
         registry().register("not a thing")  # type: ignore[arg-type]
