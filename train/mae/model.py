@@ -9,6 +9,13 @@ token's points: the agent's future (F × 2, in the Prediction frame), its histor
 position (H × 2), a lane's points relative to its centre (P × 2). Losses over the hidden tokens' valid points
 only: L1 for future and history, MSE for lanes, weighted 1, 1, 0.35 (the official weights).
 
+Padding differs from the official code when a batch holds two or more scenes: the official encoder's key-padding
+mask is a float tensor (pad_sequence of float zeros with padding value 1.0), which MultiheadAttention adds to the
+attention logits, so every padded slot (a zero token) is attended, its logit raised by 1, instead of being masked;
+here padded slots are masked (a boolean mask; the official decoder's mask is boolean too). With one scene per
+batch (nothing padded) both agree; with more, the official losses and gradients include those slots, so numbers
+of the official MAE pre-training are not comparable with this objective's.
+
 The backbone's forecasting heads get no gradient here and are frozen (requires_grad False, as SmartPretrain
 freezes them), so DDP needs no find_unused_parameters; every other parameter enters each step's graph (a zero
 term keeps a group without hidden tokens in it).
@@ -126,12 +133,15 @@ class MaskedAutoencoder(nn.Module):
             start += n
         return out
 
-    def forward(self, batch: Any) -> dict[str, torch.Tensor]:
-        """"loss" (with graph) and the detached "future_loss", "history_loss", "lane_loss", "num_agents"."""
+    def forward(self, batch: Any, visible: dict[str, torch.Tensor] | None = None) -> dict[str, torch.Tensor]:
+        """"loss" (with graph) and the detached "future_loss", "history_loss", "lane_loss", "num_agents".
+        `visible`: the tokens to show per group (default: drawn by `visible`, as training does; given, e.g. the
+        official masking of a golden scene)."""
         backbone = self.backbone
         assert isinstance(backbone, MaskedTokenBackbone)
         tokens = backbone.tokens(batch)
-        visible = self.visible(tokens)
+        if visible is None:
+            visible = self.visible(tokens)
         encoded = backbone.encode_tokens(tokens.only(visible))
         reconstruction = self.decode(tokens, encoded, visible)
         targets = backbone.token_targets(batch)
