@@ -23,6 +23,15 @@ Decisions (HPNet's own preprocessing is for AV1 only; these keep its meaning on 
   at each history step). `y` / `y_valid` = the same future in the agent frame, valid only where the agent is
   observed at the current step: what evaluation scores. A pre-training window has none.
 - Coordinates stay in the scenario's frame; the model expresses every relation in the receiving token's frame.
+
+`parity="official"` (model.py) applies the official ArgoverseV1Dataset's rules instead, each causal as above:
+agents ordered by their first observed history step (the official order of first appearance in the CSV; ties
+keep the source row order, since the schema does not keep the CSV's row order within a timestamp); the step
+heading is the direction of that step's own motion and 0 where it has none (the step or its predecessor
+unobserved, or no displacement); lanes are those whose centreline bounding box overlaps the square around the
+centre of the observed history positions' bounding box, of half-side the larger half-extent plus `map_radius`
+(the official margin; argoverse-api's `get_lane_ids_in_xy_bbox` over each lane's bounds), a superset of the radius
+crop. The agent set is the same under both (observed at least once in the history).
 """
 
 from __future__ import annotations
@@ -33,7 +42,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 from smartpretrain.schema import PolylineType, Scenario, TurnDirection
-from smartpretrain.train.backbones.hpnet.lanes import lane_graph, lanes_near
+from smartpretrain.train.backbones.hpnet.lanes import lane_graph, lanes_in_box, lanes_near
 from smartpretrain.train.backbones.tensor_fields import TensorFields
 from smartpretrain.train.frames import to_agent_frame
 
@@ -102,6 +111,13 @@ class HPNetBatch(HPNetTensors):
 
 
 
+def both_steps(valid: np.ndarray) -> np.ndarray:
+    """Bool [N, H]: the step and its predecessor are observed (never at step 0): where a step has a motion."""
+    both = np.zeros_like(valid)
+    both[:, 1:] = valid[:, 1:] & valid[:, :-1]
+    return both
+
+
 def step_headings(scenario: Scenario, rows: np.ndarray, steps: np.ndarray, inside: np.ndarray,
                   valid: np.ndarray, positions: np.ndarray) -> np.ndarray:
     """Heading [N, H] of every kept agent's frame at each history step (module doc), from steps <= it only."""
@@ -129,13 +145,27 @@ def step_headings(scenario: Scenario, rows: np.ndarray, steps: np.ndarray, insid
     return heading
 
 
-def lane_tokens(scenario: Scenario, centres: np.ndarray, radius: float, num_hops: int) -> dict[str, np.ndarray]:
-    """Lanes near `centres` [P, 2] (observed history positions) as HPNet's lane and centreline-segment tokens."""
+def official_step_headings(valid: np.ndarray, motion: np.ndarray) -> np.ndarray:
+    """parity=official: heading [N, H] = the direction of each step's own motion `motion` [N, H, 2] (zero where
+    the step or its predecessor is unobserved), 0 where there is none (atan2(0, 0))."""
+    return np.where(valid, np.arctan2(motion[..., 1], motion[..., 0]), 0.0)
+
+
+def first_appearance_order(valid: np.ndarray) -> np.ndarray:
+    """parity=official: the permutation of agents by first observed history step, ties in source row order."""
+    return np.argsort(np.argmax(valid, axis=1), kind="stable")
+
+
+def lane_tokens(scenario: Scenario, centres: np.ndarray, radius: float, num_hops: int,
+                official_crop: bool = False) -> dict[str, np.ndarray]:
+    """Lanes around `centres` [P, 2] (observed history positions) as HPNet's lane and centreline-segment tokens:
+    within `radius` of a centre, or (`official_crop`) overlapping their bounding box grown by `radius`."""
     offsets = scenario.polyline_offsets.astype(np.int64)
     counts = np.diff(offsets)
     candidates = np.flatnonzero((scenario.polyline_type == PolylineType.LANE_CENTERLINE) & (counts >= 2))
     points = scenario.map_points[:, :2].astype(np.float64)
-    lanes = lanes_near(points, offsets, candidates, centres, radius)
+    crop = lanes_in_box if official_crop else lanes_near
+    lanes = crop(points, offsets, candidates, centres, radius)
     positions, headings, attributes = [], [], []
     seg_pos, seg_heading, seg_length, seg_lane = [], [], [], []
     for row, lane in enumerate(lanes):
@@ -171,8 +201,9 @@ def lane_tokens(scenario: Scenario, centres: np.ndarray, radius: float, num_hops
 
 
 def featurize(scenario: Scenario, history_steps: int, future_steps: int, map_radius: float,
-              num_hops: int) -> HPNetSample:
-    """One scenario (window or downstream sample) → HPNetSample (module doc for every decision)."""
+              num_hops: int, parity: str = "project") -> HPNetSample:
+    """One scenario (window or downstream sample) → HPNetSample (module doc for every decision, `parity` too)."""
+    official = parity == "official"
     horizon = scenario.valid.shape[1]
     current = scenario.current_step
     steps = np.arange(current - history_steps + 1, current + 1)
@@ -180,16 +211,19 @@ def featurize(scenario: Scenario, history_steps: int, future_steps: int, map_rad
     hist_valid = np.zeros((scenario.num_agents, history_steps), dtype=bool)
     hist_valid[:, inside] = scenario.valid[:, steps[inside]]
     rows = np.flatnonzero(hist_valid.any(axis=1))
+    if official:
+        rows = rows[first_appearance_order(hist_valid[rows])]
     valid = hist_valid[rows]
     n = rows.size
 
     positions = np.zeros((n, history_steps, 2), dtype=np.float64)
     positions[:, inside] = scenario.position[rows][:, steps[inside], :2]
     positions[~valid] = 0.0
-    motion = np.zeros_like(positions)
-    both = valid[:, 1:] & valid[:, :-1]
-    motion[:, 1:] = np.where(both[..., None], positions[:, 1:] - positions[:, :-1], 0.0)
-    heading_steps = step_headings(scenario, rows, steps, inside, valid, positions)
+    motion = np.where(both_steps(valid)[..., None], positions - np.roll(positions, 1, axis=1), 0.0)
+    if official:
+        heading_steps = official_step_headings(both_steps(valid), motion)
+    else:
+        heading_steps = step_headings(scenario, rows, steps, inside, valid, positions)
 
     last = history_steps - 1 - np.argmax(valid[:, ::-1], axis=1) if n else np.zeros(0, dtype=np.int64)
     origin = positions[np.arange(n), last]
@@ -208,7 +242,7 @@ def featurize(scenario: Scenario, history_steps: int, future_steps: int, map_rad
     y = to_agent_frame(future, origin, heading) if n else np.zeros((0, future_steps, 2), np.float32)
     y[~y_valid] = 0.0
 
-    lanes = lane_tokens(scenario, positions[valid], map_radius, num_hops)
+    lanes = lane_tokens(scenario, positions[valid], map_radius, num_hops, official_crop=official)
     return HPNetSample(
         scenario_id=scenario.scenario_id,
         track_id=[scenario.track_id[i] for i in rows],

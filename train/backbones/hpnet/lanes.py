@@ -32,6 +32,25 @@ def lanes_near(points: np.ndarray, offsets: np.ndarray, candidates: np.ndarray, 
     return candidates[near[candidates]]
 
 
+def lanes_in_box(points: np.ndarray, offsets: np.ndarray, candidates: np.ndarray, centres: np.ndarray,
+                 margin: float) -> np.ndarray:
+    """parity=official: the candidate polylines (ascending) whose bounding box overlaps (closed intervals) the
+    axis-aligned square around the centre of `centres`' bounding box, of half-side max(half width, half height)
+    + `margin` (the official HPNet crop: argoverse-api's get_lane_ids_in_xy_bbox)."""
+    if candidates.size == 0 or centres.size == 0:
+        return candidates[:0]
+    low, high = centres.min(axis=0), centres.max(axis=0)
+    centre, half = (low + high) / 2, float(((high - low) / 2).max()) + margin
+    # bounds of each candidate: reduce over [start, end) pairs (every other reduceat row; one padding row so that
+    # an end at the last point is a valid index)
+    padded = np.concatenate([points, points[-1:]])
+    pairs = np.stack([offsets[candidates], offsets[candidates + 1]], axis=1).reshape(-1)
+    box_low = np.minimum.reduceat(padded, pairs)[::2]
+    box_high = np.maximum.reduceat(padded, pairs)[::2]
+    overlap = ((box_low <= centre + half) & (box_high >= centre - half)).all(axis=1)
+    return candidates[overlap]
+
+
 def lane_graph(scenario: Scenario, lanes: np.ndarray, num_hops: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Lane-lane edges among `lanes` (polyline indices; rows = their order): index [2, E] int64 (source,
     destination), hop [E] float32, type [E] int64 (adjacent / predecessor / successor)."""

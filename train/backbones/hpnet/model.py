@@ -17,6 +17,12 @@ trajectory decoder reads there), averaged over the modes. SmartPretrain pre-trai
 builds K = 6 and `load_encoder_state_dict` tiles the pre-trained token to all six. The official AV1 configuration
 (D 128, 8 heads, 2 rounds, 4 hops, H 20, F 30, K 6) has 4,069,881 parameters; these modules have the same
 shapes except that every relation MLP reads each angle as its cosine and sine (edges.py says why): 4,071,673.
+
+`parity="official"` (`--model-option parity=official`; parity.py) turns every documented deviation off at once:
+the official relation features (raw angles, edges.official_relation; then `hpnet` has exactly the official
+4,069,881 parameters and the official state dict maps 1:1, official.py) and the official data rules of
+features.py (agent order, step heading, lane crop), and the official loss rows (loss.py: the mode classification
+also over rows without an observed target, label 0).
 """
 
 from __future__ import annotations
@@ -27,13 +33,14 @@ from dataclasses import dataclass
 import torch
 from smartpretrain.schema import Scenario
 from smartpretrain.train.backbones.base import AgentIndex, Backbone, Prediction
-from smartpretrain.train.backbones.hpnet.edges import RELATION_DIM, Edges, Poses, proposal_edges, refinement_edges
+from smartpretrain.train.backbones.hpnet.edges import Edges, Poses, proposal_edges, refinement_edges, relation_of
 from smartpretrain.train.backbones.hpnet.features import LABEL_FIELDS, HPNetBatch, HPNetSample, collate, featurize
 from smartpretrain.train.backbones.hpnet.loss import hpnet_loss, predicted_steps
 from smartpretrain.train.backbones.hpnet.map_encoder import MapEncoder
 from smartpretrain.train.backbones.hpnet.mlp import TwoLayerMLP
 from smartpretrain.train.backbones.hpnet.stages import ContextAttention, TripleAttention
 from smartpretrain.train.backbones.layers.init import init_weights
+from smartpretrain.train.backbones.parity import DEFAULT_PARITY, check_parity
 from torch import nn
 
 ENCODER_PREFIXES = ("map_encoder.", "mode_tokens.", "motion_embed.", "lane_relation_embed.",
@@ -87,6 +94,7 @@ class HPNet(Backbone):
         l2a_radius: float = 50.0,
         map_radius: float = 50.0,
         num_visible_steps: int = 2,
+        parity: str = DEFAULT_PARITY,
     ) -> None:
         super().__init__(history_steps=history_steps, future_steps=future_steps, num_modes=num_modes,
                          embed_dim=embed_dim)
@@ -95,15 +103,17 @@ class HPNet(Backbone):
         self.num_hops, self.pos_duration, self.pred_duration = num_hops, pos_duration, pred_duration
         self.a2a_radius, self.l2a_radius, self.map_radius = a2a_radius, l2a_radius, map_radius
         self.num_visible_steps = num_visible_steps
+        self.parity = check_parity(parity, "hpnet")
+        self.relate, relation_dim = relation_of(self.parity)
         dim = embed_dim
-        self.map_encoder = MapEncoder(dim, num_heads, dropout)
+        self.map_encoder = MapEncoder(dim, num_heads, dropout, self.parity)
         self.mode_tokens = nn.Embedding(num_modes, dim)
         self.motion_embed = TwoLayerMLP(1, dim, dim)
-        self.lane_relation_embed = TwoLayerMLP(RELATION_DIM, dim, dim)
-        self.track_relation_embed = TwoLayerMLP(RELATION_DIM + 1, dim, dim)  # + the step interval
-        self.history_relation_embed = TwoLayerMLP(RELATION_DIM + 1, dim, dim)
-        self.agent_relation_embed = TwoLayerMLP(RELATION_DIM, dim, dim)
-        self.mode_relation_embed = TwoLayerMLP(RELATION_DIM, dim, dim)  # only the refinement stage relates modes
+        self.lane_relation_embed = TwoLayerMLP(relation_dim, dim, dim)
+        self.track_relation_embed = TwoLayerMLP(relation_dim + 1, dim, dim)  # + the step interval
+        self.history_relation_embed = TwoLayerMLP(relation_dim + 1, dim, dim)
+        self.agent_relation_embed = TwoLayerMLP(relation_dim, dim, dim)
+        self.mode_relation_embed = TwoLayerMLP(relation_dim, dim, dim)  # only the refinement stage relates modes
         self.proposal_context = ContextAttention(dim, num_heads, dropout)
         self.proposal_attention = TripleAttention(dim, num_heads, dropout, num_attn_layers, mode_relation=False)
         self.proposal_head = TwoLayerMLP(dim, dim, future_steps * 2)
@@ -124,7 +134,7 @@ class HPNet(Backbone):
 
     def featurize(self, scenario: Scenario) -> HPNetSample:
         """Scenario → HPNetSample (decisions in features.py's module doc)."""
-        return featurize(scenario, self.history_steps, self.future_steps, self.map_radius, self.num_hops)
+        return featurize(scenario, self.history_steps, self.future_steps, self.map_radius, self.num_hops, self.parity)
 
     def collate(self, samples: Sequence[HPNetSample]) -> HPNetBatch:
         """Samples → one flat batch (no CUDA, no globals: safe in DataLoader workers)."""
@@ -163,7 +173,7 @@ class HPNet(Backbone):
         n, steps = batch.valid.shape
         edges = proposal_edges(batch.positions, batch.step_heading, batch.valid, batch.agent_batch,
                                batch.num_scenes, lane_poses, self.num_modes, self.pos_duration, self.pred_duration,
-                               self.a2a_radius, self.l2a_radius)
+                               self.a2a_radius, self.l2a_radius, self.relate)
         tokens = self.mode_tokens.weight.repeat(n * steps, 1)
         return self._stage(self.proposal_context, self.proposal_attention, tokens, tracks, lanes, edges, None)
 
@@ -207,7 +217,7 @@ class HPNet(Backbone):
         anchor_local = to_local(anchor, anchor_xy, anchor_yaw)
         edges = refinement_edges(batch.positions, batch.step_heading, batch.valid, batch.agent_batch,
                                  batch.num_scenes, lane_poses, anchor_xy, anchor_yaw, f // 2, self.pos_duration,
-                                 self.pred_duration, self.a2a_radius, self.l2a_radius)
+                                 self.pred_duration, self.a2a_radius, self.l2a_radius, self.relate)
         refine = self.anchor_embed(anchor_local.reshape(-1, f * 2))
         refine = self._stage(self.refine_context, self.refine_attention, refine, tracks, lanes, edges,
                              self.mode_relation_embed)
@@ -224,7 +234,7 @@ class HPNet(Backbone):
         if not isinstance(prediction, HPNetPrediction) or prediction.proposal is None:
             raise ValueError("HPNet's loss needs the per-step predictions of HPNet.forward")
         return hpnet_loss(batch, prediction.proposal, prediction.refined, prediction.step_logits,
-                          self.num_visible_steps)
+                          self.num_visible_steps, official_rows=self.parity == "official")
 
     def encoder_state_dict(self) -> dict[str, torch.Tensor]:
         """Map encoder, mode tokens, embeddings and the proposal stage (everything `encode` uses)."""
