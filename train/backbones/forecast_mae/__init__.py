@@ -9,14 +9,17 @@ from smartpretrain.train.backbones.registry import register
 __all__ = ["ForecastMAE"]
 
 # The official fine-tuning and MAE pre-training configs (conf/config.yaml, trainer_forecast.py, trainer_mae.py): 60
-# epochs, AdamW lr 1e-3, weight decay 1e-4, 10 warm-up epochs (their first epoch at lr/10), cosine to 1e-6.
-_OFFICIAL = dict(epochs=60, lr=1e-3, weight_decay=1e-4, warmup_epochs=10.0, warmup_start_lr=1e-4, final_lr=1e-6)
+# epochs, AdamW lr 1e-3, weight decay 1e-4, 10 warm-up epochs (their first epoch at lr/10), cosine to 1e-6, and the
+# gradients clipped to total norm 5 (config.yaml's gradient_clip_val / _algorithm norm, which train.py gives the
+# Lightning trainer of both phases). The recipe of both parity modes: clipping is training, not the model.
+_OFFICIAL = dict(epochs=60, lr=1e-3, weight_decay=1e-4, warmup_epochs=10.0, warmup_start_lr=1e-4, final_lr=1e-6,
+                 grad_clip_norm=5.0)
 register("forecast_mae", ForecastMAE, {
     "forecast_mae": {},
     # A small CPU preset for tests and quick runs: width 32, 100 m around the focal agent, 2-layer encoder.
     "forecast_mae32": {"embed_dim": 32, "num_heads": 4, "encoder_depth": 2, "radius": 100.0,
                        "lane_hidden": (32, 64)},
 }, pretrain=Recipe(**_OFFICIAL, source="Forecast-MAE's MAE pre-training: 60 epochs, AdamW 1e-3, weight decay 1e-4, "
-                   "10 warm-up epochs, cosine to 1e-6"),
+                   "10 warm-up epochs, cosine to 1e-6, gradient norm clipped to 5"),
    finetune=Recipe(**_OFFICIAL, source="Forecast-MAE's fine-tuning: 60 epochs, AdamW 1e-3, weight decay 1e-4, "
-                   "10 warm-up epochs, cosine to 1e-6"))
+                   "10 warm-up epochs, cosine to 1e-6, gradient norm clipped to 5"))

@@ -37,7 +37,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 from smartpretrain.schema import AgentType, FieldSource, Scenario
-from smartpretrain.train.backbones.forecast_mae.lanes import lane_pieces
+from smartpretrain.train.backbones.forecast_mae.lanes import lane_pieces, official_lanes
 from smartpretrain.train.backbones.tensor_fields import TensorFields
 from smartpretrain.train.frames import to_agent_frame
 
@@ -46,6 +46,7 @@ AGENT_FIELDS = ("x", "speed_diff", "valid", "positions", "center", "angle", "age
 LANE_FIELDS = ("lane_points", "lane_point_valid", "lane_center", "lane_angle")
 LABEL_FIELDS = ("y", "y_valid", "future_ok")
 MIN_FRAME_DISPLACEMENT_M = 1e-3
+OFFICIAL_LANE_DISTANCE_M = 5.0  # parity=official: agents farther than this from every lane point are dropped
 NUM_AGENT_CLASSES = 4
 _CLASS = np.full(max(AgentType) + 1, 3, dtype=np.int64)  # AgentType → the official class; others: 3
 _CLASS[[AgentType.VEHICLE, AgentType.BUS]] = 0
@@ -133,9 +134,68 @@ def _wrap(angle: np.ndarray) -> np.ndarray:
     return (angle + np.pi) % (2 * np.pi) - np.pi
 
 
+def _lanes(scenario: Scenario, origin: np.ndarray, heading: float, radius: float, lane_points: int,
+           lane_piece_m: float, official: bool) -> dict[str, np.ndarray]:
+    """Lane tokens in the focal frame (module doc): points (zero at padding), their validity, centre, angle."""
+    if official:
+        pieces = official_lanes(scenario, origin, radius, lane_points)
+    else:
+        pieces = lane_pieces(scenario, lane_points, lane_piece_m)
+    m = pieces.shape[0]
+    local = to_agent_frame(pieces, np.broadcast_to(origin, (m, 2)), np.full(m, heading), np.float64)
+    point_valid = (np.abs(local) <= radius).all(axis=-1)
+    kept = point_valid.any(axis=1)
+    local, point_valid = local[kept], point_valid[kept]
+    mid = lane_points // 2
+    lane_center = (local[:, mid - 1] + local[:, mid]) / 2
+    delta = local[:, mid] - local[:, mid - 1]
+    lane_angle = np.arctan2(delta[:, 1], delta[:, 0])
+    local[~point_valid] = 0.0
+    return {"points": local, "valid": point_valid, "center": lane_center, "angle": lane_angle}
+
+
+def near_lanes(centres: np.ndarray, lane_points: np.ndarray) -> np.ndarray:
+    """parity=official: bool [n], agents whose current position `centres` [n, 2] (focal frame) lies within
+    `OFFICIAL_LANE_DISTANCE_M` of a lane point; every point of the lanes [M, P, 2] counts, the zeros of padded
+    points too, as in the official extractor (so the surroundings of the focal agent's position count whenever a
+    lane reaches beyond the crop). Without any lane nobody is filtered."""
+    samples = lane_points.reshape(-1, 2)
+    if samples.shape[0] == 0:
+        return np.ones(centres.shape[0], dtype=bool)
+    nearest = np.full(centres.shape[0], np.inf)
+    for chunk in range(0, samples.shape[0], 4096):
+        d = centres[:, None, :] - samples[None, chunk:chunk + 4096]
+        nearest = np.minimum(nearest, np.hypot(d[..., 0], d[..., 1]).min(axis=1))
+    return nearest < OFFICIAL_LANE_DISTANCE_M
+
+
+def _agent_rows(scenario: Scenario, hist_valid: np.ndarray, steps: np.ndarray, inside: np.ndarray,
+                clipped: np.ndarray, radius: float, official: bool) -> tuple[np.ndarray, int, float]:
+    """(kept rows, index of the frame agent among them, frame heading): agents observed in the history (official:
+    at the current step) within `radius` of the frame origin, and the frame agent."""
+    rows = np.flatnonzero(hist_valid.any(axis=1))
+    if rows.size == 0:
+        raise ValueError(f"{scenario.scenario_id}: no agent is observed in the history")
+    valid = hist_valid[rows]
+    history_steps = valid.shape[1]
+    xy = np.zeros((rows.size, history_steps, 2))
+    xy[:, inside] = scenario.position[rows][:, steps[inside], :2]
+    focal = choose_focal(scenario, rows, valid)
+    frame_heading = _frame_heading(scenario, int(rows[focal]), clipped, valid[focal], xy[focal])
+    last = history_steps - 1 - np.argmax(valid[:, ::-1], axis=1)
+    centre_scene = xy[np.arange(rows.size), last]
+    keep = np.hypot(*(centre_scene - centre_scene[focal]).T) <= radius
+    if official:
+        keep &= valid[:, -1]
+    keep[focal] = True
+    return rows[keep], int(np.cumsum(keep)[focal] - 1), frame_heading
+
+
 def featurize(scenario: Scenario, history_steps: int, future_steps: int, radius: float, lane_points: int,
-              lane_piece_m: float) -> ForecastMAESample:
-    """One scenario (window or downstream sample) → ForecastMAESample (module doc for every decision)."""
+              lane_piece_m: float, parity: str = "project") -> ForecastMAESample:
+    """One scenario (window or downstream sample) → ForecastMAESample (module doc for every decision, `parity`
+    too)."""
+    official = parity == "official"
     horizon = scenario.valid.shape[1]
     current = scenario.current_step
     steps = np.arange(current - history_steps + 1, current + 1)
@@ -143,24 +203,38 @@ def featurize(scenario: Scenario, history_steps: int, future_steps: int, radius:
     clipped = np.clip(steps, 0, max(horizon - 1, 0))
     hist_valid = np.zeros((scenario.num_agents, history_steps), dtype=bool)
     hist_valid[:, inside] = scenario.valid[:, steps[inside]]
-    rows = np.flatnonzero(hist_valid.any(axis=1))
-    if rows.size == 0:
-        raise ValueError(f"{scenario.scenario_id}: no agent is observed in the history")
-    valid = hist_valid[rows]
-    xy = np.zeros((rows.size, history_steps, 2))
-    xy[:, inside] = scenario.position[rows][:, steps[inside], :2]
-    focal = choose_focal(scenario, rows, valid)
-    frame_heading = _frame_heading(scenario, int(rows[focal]), clipped, valid[focal], xy[focal])
-    n_all = rows.size
-    last = history_steps - 1 - np.argmax(valid[:, ::-1], axis=1)
-    centre_scene = xy[np.arange(n_all), last]
-    frame_origin = centre_scene[focal]
-    keep = np.hypot(*(centre_scene - frame_origin).T) <= radius
-    keep[focal] = True
-    focal = int(np.cumsum(keep)[focal] - 1)
-    rows, valid, xy, last, centre_scene = rows[keep], valid[keep], xy[keep], last[keep], centre_scene[keep]
-    n = rows.size
+    rows, focal, frame_heading = _agent_rows(scenario, hist_valid, steps, inside, clipped, radius, official)
 
+    def agent_positions(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        valid = hist_valid[rows]
+        xy = np.zeros((rows.size, history_steps, 2))
+        xy[:, inside] = scenario.position[rows][:, steps[inside], :2]
+        last = history_steps - 1 - np.argmax(valid[:, ::-1], axis=1)
+        return valid, xy, last
+
+    valid, xy, last = agent_positions(rows)
+    frame_origin = xy[focal, last[focal]]
+    lanes = _lanes(scenario, frame_origin, frame_heading, radius, lane_points, lane_piece_m, official)
+    if official:  # the 5 m agent-to-lane filter, then the focal agent first (the official order)
+        centres = to_agent_frame(xy[np.arange(rows.size), last][:, None], np.broadcast_to(frame_origin, (rows.size, 2)),
+                                 np.full(rows.size, frame_heading), np.float64)[:, 0]
+        near = near_lanes(centres, lanes["points"])
+        near[focal] = True
+        others = np.flatnonzero(near)
+        rows = np.concatenate([rows[focal:focal + 1], rows[others[others != focal]]])
+        focal = 0
+        valid, xy, last = agent_positions(rows)
+    return _sample(scenario, rows, focal, valid, xy, last, frame_origin, frame_heading, steps, inside, clipped,
+                   future_steps, lanes, official)
+
+
+def _sample(scenario: Scenario, rows: np.ndarray, focal: int, valid: np.ndarray, xy: np.ndarray, last: np.ndarray,
+            frame_origin: np.ndarray, frame_heading: float, steps: np.ndarray, inside: np.ndarray,
+            clipped: np.ndarray, future_steps: int, lanes: dict[str, np.ndarray], official: bool) -> ForecastMAESample:
+    """The kept agents' features and labels in the focal frame (module doc)."""
+    n, history_steps = valid.shape
+    horizon, current = scenario.valid.shape[1], scenario.current_step
+    centre_scene = xy[np.arange(n), last]
     headings = np.full(n, frame_heading)
     positions = to_agent_frame(xy, np.broadcast_to(frame_origin, (n, 2)), headings, np.float64)
     positions[~valid] = 0.0
@@ -188,8 +262,6 @@ def featurize(scenario: Scenario, history_steps: int, future_steps: int, radius:
         y_valid[:, f_inside] = scenario.valid[rows][:, fsteps[f_inside]]
         future_xy[:, f_inside] = scenario.position[rows][:, fsteps[f_inside], :2]
     y_valid &= current_valid[:, None]
-    y = to_agent_frame(future_xy, centre_scene, headings)
-    y[~y_valid] = 0.0
     types = scenario.agent_type[rows]
     agent_class = _CLASS[np.clip(types.astype(np.int64), 0, _CLASS.size - 1)]
     trainable = ~np.isin(types, _STATIC_TYPES)
@@ -198,19 +270,11 @@ def featurize(scenario: Scenario, history_steps: int, future_steps: int, radius:
         trainable &= types != AgentType.UNKNOWN
     is_focal = np.zeros(n, dtype=bool)
     is_focal[focal] = True
+    if official:  # the official extractor removes the future of the types it does not train
+        y_valid &= (trainable | is_focal)[:, None]
+    y = to_agent_frame(future_xy, centre_scene, headings)
+    y[~y_valid] = 0.0
     future_ok = y_valid.any(axis=1) & (trainable | is_focal)
-
-    pieces = lane_pieces(scenario, lane_points, lane_piece_m)
-    m = pieces.shape[0]
-    local = to_agent_frame(pieces, np.broadcast_to(frame_origin, (m, 2)), np.full(m, frame_heading), np.float64)
-    point_valid = (np.abs(local) <= radius).all(axis=-1)
-    kept = point_valid.any(axis=1)
-    local, point_valid = local[kept], point_valid[kept]
-    mid = lane_points // 2
-    lane_center = (local[:, mid - 1] + local[:, mid]) / 2
-    delta = local[:, mid] - local[:, mid - 1]
-    lane_angle = np.arctan2(delta[:, 1], delta[:, 0])
-    local[~point_valid] = 0.0
 
     def f32(a: np.ndarray) -> torch.Tensor:
         return torch.from_numpy(np.ascontiguousarray(a, dtype=np.float32))
@@ -222,8 +286,9 @@ def featurize(scenario: Scenario, history_steps: int, future_steps: int, radius:
         center=f32(center), angle=f32(angle), agent_type=torch.from_numpy(agent_class),
         focal=torch.from_numpy(is_focal), origin=f32(centre_scene), frame_heading=f32(headings),
         current_valid=torch.from_numpy(current_valid.copy()), y=f32(y), y_valid=torch.from_numpy(y_valid),
-        future_ok=torch.from_numpy(future_ok), lane_points=f32(local),
-        lane_point_valid=torch.from_numpy(point_valid.copy()), lane_center=f32(lane_center), lane_angle=f32(lane_angle),
+        future_ok=torch.from_numpy(future_ok), lane_points=f32(lanes["points"]),
+        lane_point_valid=torch.from_numpy(lanes["valid"].copy()), lane_center=f32(lanes["center"]),
+        lane_angle=f32(lanes["angle"]),
     )
 
 

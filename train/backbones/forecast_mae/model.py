@@ -20,9 +20,16 @@ Loss (the official one): for the focal agent, the mode with the least summed L2 
 it plus the cross entropy of the logits against it; SmoothL1 of the dense prediction for every other agent with a
 future (`future_ok`); all three means over valid (step, coordinate) entries (the official code assumes a fully
 observed focal future, which AV2 guarantees), summed.
-Not carried over: the official extractor's 5 m agent-to-lane filter, and gradient clipping at norm 5 (the shared
-loop has none). BatchNorm statistics of the lane encoder are over real lanes only (the official padded batch
-includes empty lanes).
+Gradient clipping at norm 5 (the official trainer's, for fine-tuning and MAE pre-training alike) is in the
+family's recipes (__init__.py), whatever the parity. BatchNorm statistics of the lane encoder are over real lanes
+only (the official padded batch includes empty lanes; eval mode, which the golden tests compare, uses the stored
+statistics either way).
+
+`parity="official"` (`--model-option parity=official`; parity.py): the official extractor's data rules
+(features.py: agents observed at the current step, the 5 m agent-to-lane filter, the focal agent first, no future
+for the types the official does not train, lanes as the midpoint of their two boundaries without cutting, av2's
+lane preselection). The network is the official one under both (1,923,357 parameters); official.py maps the
+official checkpoints onto it.
 """
 
 from __future__ import annotations
@@ -45,6 +52,7 @@ from smartpretrain.train.backbones.forecast_mae.features import (
 from smartpretrain.train.backbones.forecast_mae.lane_embedding import LaneEmbedding
 from smartpretrain.train.backbones.layers.scene_tokens import SceneLayout
 from smartpretrain.train.backbones.layers.transformer import TransformerBlock
+from smartpretrain.train.backbones.parity import DEFAULT_PARITY, check_parity
 from torch import nn
 from torch.nn import functional as F
 
@@ -78,13 +86,14 @@ class ForecastMAE(Backbone, MaskedTokenBackbone):
     def __init__(self, embed_dim: int = 128, history_steps: int = 50, future_steps: int = 60, num_modes: int = 6,
                  num_heads: int = 8, encoder_depth: int = 4, mlp_ratio: float = 4.0, drop_path: float = 0.2,
                  radius: float = 150.0, lane_points: int = 20, lane_piece_m: float = 30.0,
-                 lane_hidden: Sequence[int] = (128, 256)) -> None:
+                 lane_hidden: Sequence[int] = (128, 256), parity: str = DEFAULT_PARITY) -> None:
         super().__init__(history_steps=history_steps, future_steps=future_steps, num_modes=num_modes,
                          embed_dim=embed_dim)
         if embed_dim % 4 or embed_dim % num_heads:
             raise ValueError(f"embed_dim {embed_dim} must be divisible by 4 and by num_heads {num_heads}")
         if lane_points < 2:
             raise ValueError(f"lane_points must be >= 2, got {lane_points}")
+        self.parity = check_parity(parity, "forecast_mae")
         self.num_heads, self.drop_path, self.radius = num_heads, drop_path, radius
         self.lane_points, self.lane_piece_m = lane_points, lane_piece_m
         self.hist_embed = AgentEmbedding(4, embed_dim // 4, drop_path)
@@ -107,7 +116,7 @@ class ForecastMAE(Backbone, MaskedTokenBackbone):
     def featurize(self, scenario: Scenario) -> ForecastMAESample:
         """Scenario → sample in the focal frame (features.py's module doc)."""
         return featurize(scenario, self.history_steps, self.future_steps, self.radius, self.lane_points,
-                         self.lane_piece_m)
+                         self.lane_piece_m, self.parity)
 
     def collate(self, samples: Sequence[ForecastMAESample]) -> ForecastMAEBatch:
         return collate(samples)
@@ -217,23 +226,31 @@ class ForecastMAE(Backbone, MaskedTokenBackbone):
         logits = logits.index_put((focal,), logits_focal)
         return Prediction(trajectories=trajectories, logits=logits)
 
-    def loss(self, batch: ForecastMAEBatch, prediction: Prediction) -> torch.Tensor:
-        """The official objective (module docstring); zero with a graph when the batch has no labels."""
-        zero = (prediction.trajectories.sum() + prediction.logits.sum()) * 0.0
+    def loss_terms(self, batch: ForecastMAEBatch, prediction: Prediction) -> dict[str, torch.Tensor]:
+        """The official objective's terms (module docstring): "reg" and "cls" of the focal agent, "others_reg" of
+        the dense predictions; a term without labels in the batch is absent."""
+        terms = {}
         focal = batch.focal & batch.future_ok
         mask = batch.y_valid[focal]
-        total = zero
         if bool(focal.any()):
             modes, target = prediction.trajectories[focal], batch.y[focal]
             l2 = ((modes - target[:, None]).norm(dim=-1) * mask[:, None]).sum(dim=-1)
             best = l2.argmin(dim=-1)
             winner = modes[torch.arange(modes.shape[0], device=modes.device), best]
-            total = total + F.smooth_l1_loss(winner[mask], target[mask]) + F.cross_entropy(
-                prediction.logits[focal], best.detach())
+            terms["reg"] = F.smooth_l1_loss(winner[mask], target[mask])
+            terms["cls"] = F.cross_entropy(prediction.logits[focal], best.detach())
         others = ~batch.focal & batch.future_ok
         if bool(others.any()):
             valid = batch.y_valid[others]
-            total = total + F.smooth_l1_loss(prediction.trajectories[others, 0][valid], batch.y[others][valid])
+            terms["others_reg"] = F.smooth_l1_loss(prediction.trajectories[others, 0][valid], batch.y[others][valid])
+        return terms
+
+    def loss(self, batch: ForecastMAEBatch, prediction: Prediction) -> torch.Tensor:
+        """The official objective (module docstring): the sum of `loss_terms`; zero with a graph when the batch
+        has no labels."""
+        total = (prediction.trajectories.sum() + prediction.logits.sum()) * 0.0
+        for term in self.loss_terms(batch, prediction).values():
+            total = total + term
         return total
 
     def encoder_state_dict(self) -> dict[str, torch.Tensor]:
