@@ -18,10 +18,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from smartpretrain.schema import Scenario
+from smartpretrain.schema import AgentType, Scenario
 from smartpretrain.train.backbones import Prediction, build, registry
 from smartpretrain.train.backbones.forecast_mae import ForecastMAE
-from smartpretrain.train.backbones.forecast_mae.features import ForecastMAEBatch, ForecastMAESample
+from smartpretrain.train.backbones.forecast_mae.features import ForecastMAEBatch, ForecastMAESample, near_lanes
 from smartpretrain.train.backbones.forecast_mae.official import OFFICIAL_CHECKPOINT, mae_to_project, to_project
 from smartpretrain.train.mae.model import MaskedAutoencoder
 
@@ -29,6 +29,9 @@ GOLDEN = Path(__file__).resolve().parents[4] / ".." / "shared" / "golden" / "for
 TOLERANCE = 1e-5
 OFFICIAL_PARAMETERS = 1_923_357
 CASES = (0, 1, 2)
+# the schema types of the official extractor's ignore_type (OBJECT_TYPE_MAP 5-9)
+UNTRAINED = (AgentType.STATIC, AgentType.BACKGROUND, AgentType.CONSTRUCTION, AgentType.RIDERLESS_BICYCLE,
+             AgentType.UNKNOWN)
 
 
 @pytest.fixture(scope="module")
@@ -230,7 +233,9 @@ def test_the_mae_losses_equal_the_official(golden: dict, mae: MaskedAutoencoder,
 @pytest.fixture(scope="module")
 def scenes(golden: dict, tmp_path_factory: pytest.TempPathFactory) -> list[Scenario]:
     """Each golden scene rebuilt: the regenerated sample scene, the kept tracks' steps as the generator left them
-    (the stored padding masks), every other track as written."""
+    (the stored padding masks), every other track as written. Exception: the future of the types the official does
+    not train (static, background, construction, riderless bicycle, unknown) is as written, because the official
+    extractor itself removed it from the stored mask — featurize must remove it again."""
     pytest.importorskip("av2", reason="the AV2 sample writer (the convert extra) rebuilds the golden scenes")
     from smartpretrain.convert.argoverse2.read import read_scenario
     from smartpretrain.convert.argoverse2.write import write_sample
@@ -245,8 +250,11 @@ def scenes(golden: dict, tmp_path_factory: pytest.TempPathFactory) -> list[Scena
         assert np.isclose(scenario.heading[kept[0], 49], float(case["inputs"]["theta"])), \
             "the sample writer no longer makes the golden scenes"
         valid = scenario.valid.copy()
-        valid[kept, :padding.shape[1]] = ~padding
-        valid[kept, padding.shape[1]:] = False
+        untrained = np.isin(scenario.agent_type[kept], UNTRAINED)
+        assert padding[untrained, 50:].all()
+        valid[kept[~untrained], :padding.shape[1]] = ~padding[~untrained]
+        valid[kept[~untrained], padding.shape[1]:] = False
+        valid[kept[untrained], :50] = ~padding[untrained, :50]
         out.append(scenario.replace(valid=valid))
     return out
 
@@ -290,6 +298,18 @@ def test_featurize_with_parity_official_gives_the_official_inputs(golden: dict, 
         assert ours.shape == theirs.shape, name
         torch.testing.assert_close(ours, theirs, rtol=0, atol=1e-4, msg=name)
     assert torch.equal(sample.lane_point_valid, ~inputs["lane_padding_mask"])
+
+
+def test_the_lane_filter_counts_padded_lane_points_at_the_origin_as_the_official() -> None:
+    """The official extractor measures the 5 m to every lane point, the zeros of padded ones included: an agent
+    next to the focal agent stays whenever some lane reaches beyond the crop."""
+    agents = np.array([[3.0, 0.0], [20.0, 0.0], [4.0, 98.0]])
+    lane = np.stack([np.linspace(-50.0, 50.0, 20), np.full(20, 100.0)], axis=-1)[None]
+    assert near_lanes(agents, lane).tolist() == [False, False, True]
+    padded = lane.copy()
+    padded[0, 0] = 0.0  # a point outside the crop, zeroed as the official does
+    assert near_lanes(agents, padded).tolist() == [True, False, True]
+    assert near_lanes(agents, np.zeros((0, 20, 2))).tolist() == [True, True, True]  # no map: nobody is dropped
 
 
 def test_parity_project_featurize_differs_where_documented(golden: dict, scenes: list) -> None:
