@@ -4,7 +4,8 @@ Decisions (the official extractor is for AV2 only; these keep its meaning on eve
 - History = steps current_step-H+1 .. current_step; steps before 0 count as unobserved. Agents observed at least
   once in it are kept, in source row order (the window's leak rule, base.py), if their last observed history
   position lies within `radius` of the frame origin (the official 150 m around the focal agent); the frame agent
-  is always kept. The official extractor also drops agents more than 5 m from every lane; not done here.
+  is always kept. The official extractor also drops agents more than 5 m from every lane; only under
+  parity=official here (below).
 - Frame agent ("focal"), chosen from steps <= current_step only: the schema's focal track if it is observed at the
   current step (AV2 and AV1 downstream samples, and any window where it is observed at its last step); else the ego
   if observed at the current step (WOMD has no focal track); else the agent observed at the current step with the
@@ -27,6 +28,13 @@ Decisions (the official extractor is for AV2 only; these keep its meaning on eve
 - Lanes (lanes.py): centreline pieces of `lane_points` points in the focal frame; points outside the square of
   half-side `radius` around the origin are padding (zeroed, as the official code) and pieces with no point left
   are dropped; `lane_center` = the mean of the two middle points, `lane_angle` = the direction between them.
+
+`parity="official"` (model.py) applies the official extractor's rules (Av2Extractor.process), each reading steps
+<= the current step only, so as causal as the above: only agents observed at the current step (and the frame
+agent) are kept; after the lanes, the agents whose current position is 5 m or more from every lane point (the
+padded points' zeros included, as the official) are dropped; the focal agent comes first, the others in source row
+order; the agents of the types the official does not train lose their future (a label); lanes are
+`lanes.official_lanes` (one token per lane, boundaries' midpoint line, av2's preselection).
 """
 
 from __future__ import annotations

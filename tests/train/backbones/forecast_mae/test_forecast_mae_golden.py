@@ -119,6 +119,16 @@ def test_parity_official_keeps_the_official_parameter_count_and_the_recipe_clips
     # the official trainer clips the gradients' norm at 5 in both phases (conf/config.yaml, train.py)
     assert registry.recipe("forecast_mae", "finetune").grad_clip_norm == 5.0
     assert registry.recipe("forecast_mae", "pretrain").grad_clip_norm == 5.0
+    # ... and a run takes it from the recipe (both objectives, any preset, both parity modes)
+    from smartpretrain.train.tasks.finetune import FinetuneConfig
+    from smartpretrain.train.tasks.pretrain import PretrainConfig
+
+    for options in ({}, {"parity": "official"}):
+        assert FinetuneConfig(shards=["x"], model="forecast_mae32", model_options=options).with_recipe() \
+            .grad_clip_norm == 5.0
+        assert PretrainConfig(shards=["x"], model="forecast_mae32", objective="mae", model_options=options) \
+            .with_recipe().grad_clip_norm == 5.0
+    assert FinetuneConfig(shards=["x"], model="hpnet32").with_recipe().grad_clip_norm is None
 
 
 def test_the_import_mappings_cover_every_tensor(golden: dict) -> None:
@@ -285,7 +295,7 @@ def test_featurize_with_parity_official_gives_the_official_inputs(golden: dict, 
     assert torch.equal(sample.y_valid, ~padding[:, history:])
     assert torch.equal(sample.agent_type, inputs["x_attr"][:, 2].long())
     torch.testing.assert_close(sample.frame_heading[0], inputs["theta"][0], rtol=0, atol=0)
-    # float64 here, float32 there: coordinates up to 150 m agree to a few 1e-5 m
+    # float64 here, float32 there: coordinates up to 150 m agree to 2e-5 m (float32 rounding)
     for name, ours, theirs in (
         ("x", sample.x, inputs["x"]), ("x_positions", sample.positions, inputs["x_positions"]),
         ("x_centers", sample.center, inputs["x_centers"]),
@@ -296,7 +306,7 @@ def test_featurize_with_parity_official_gives_the_official_inputs(golden: dict, 
         ("lane_angles", sample.lane_angle, inputs["lane_angles"]),
     ):
         assert ours.shape == theirs.shape, name
-        torch.testing.assert_close(ours, theirs, rtol=0, atol=1e-4, msg=name)
+        torch.testing.assert_close(ours, theirs, rtol=0, atol=5e-5, msg=name)
     assert torch.equal(sample.lane_point_valid, ~inputs["lane_padding_mask"])
 
 

@@ -70,6 +70,7 @@ def model(golden: dict) -> HPNet:
     assert (net.pos_duration, net.pred_duration, net.a2a_radius, net.l2a_radius, net.num_hops) == (
         config["pos_duration"], config["pred_duration"], config["a2a_radius"], config["l2a_radius"],
         config["num_hops"])
+    assert sum(p.numel() for p in net.parameters()) == config["num_parameters"]
     return net
 
 
@@ -161,9 +162,9 @@ def batched(golden: dict, model: HPNet) -> dict[str, torch.Tensor]:
 
 # --- the switch ---------------------------------------------------------------------------------------------
 
-def test_parity_official_has_the_official_parameter_count(golden: dict) -> None:
+def test_parity_official_has_the_official_parameter_count() -> None:
     net = build("hpnet", parity="official")
-    assert sum(p.numel() for p in net.parameters()) == OFFICIAL_PARAMETERS == golden["config"]["num_parameters"]
+    assert sum(p.numel() for p in net.parameters()) == OFFICIAL_PARAMETERS
     assert sum(p.numel() for p in build("hpnet").parameters()) == OFFICIAL_PARAMETERS + 7 * 2 * 128  # cos/sin
     with pytest.raises(ValueError, match="hpnet: parity must be one of project, official"):
         build("hpnet", parity="paper")
