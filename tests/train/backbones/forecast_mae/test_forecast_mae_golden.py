@@ -131,7 +131,7 @@ def test_parity_official_keeps_the_official_parameter_count_and_the_recipe_clips
     assert FinetuneConfig(shards=["x"], model="hpnet32").with_recipe().grad_clip_norm is None
 
 
-def test_the_import_mappings_cover_every_tensor(golden: dict) -> None:
+def test_the_import_mappings_cover_every_tensor(golden: dict, mae: MaskedAutoencoder) -> None:
     own = build("forecast_mae", parity="official").state_dict()
     for prefix in ("", "net."):
         mapped = to_project({prefix + k: v for k, v in golden["state_dict"].items()})
@@ -141,7 +141,7 @@ def test_the_import_mappings_cover_every_tensor(golden: dict) -> None:
                       if not k.startswith(("decoder.", "dense_predictor."))}
     encoder = to_project(mae_checkpoint)
     assert sorted(encoder) == sorted(k for k in own if not k.startswith(("decoder.", "dense_predictor.")))
-    mae_own = mae_model(golden).state_dict()
+    mae_own = mae.state_dict()
     mapped = mae_to_project({**golden["state_dict"], **golden["mae_state_dict"]})
     assert sorted(mapped) == sorted(mae_own) and all(mapped[k].shape == mae_own[k].shape for k in mae_own)
     with pytest.raises(ValueError, match="'net.Backbone.mode_tokens.weight' is not a tensor of the official"):
@@ -150,22 +150,25 @@ def test_the_import_mappings_cover_every_tensor(golden: dict) -> None:
 
 # --- the forecasting model --------------------------------------------------------------------------------------
 
-def forecast(model: ForecastMAE, batch: ForecastMAEBatch) -> dict:
+def forecast(model: ForecastMAE, batch: ForecastMAEBatch, with_tokens: bool = True) -> dict:
     with torch.no_grad():
-        tokens = model.encode_tokens(model.tokens(batch))
+        tokens = model.encode_tokens(model.tokens(batch)) if with_tokens else None
         prediction = model(batch)
     return {"tokens": tokens, "prediction": prediction}
 
 
 @pytest.mark.parametrize("cases", [(0,), (1,), (2,), CASES], ids=["case0", "case1", "case2", "batched"])
 def test_the_forecasting_model_equals_the_official(golden: dict, model: ForecastMAE, cases: tuple[int, ...]) -> None:
+    """Each scene alone and the three batched; the encoder's tokens in the batched run (the costly part)."""
     batch = batch_of(golden, cases)
-    out = forecast(model, batch)
+    batched = len(cases) > 1
+    out = forecast(model, batch, with_tokens=batched)
     for case in cases:
         expected = golden["cases"][case]
         agents, lanes = rows(golden, cases, case, "agent"), rows(golden, cases, case, "lane")
-        close(out["tokens"].values["history"][agents], expected["agent_tokens"], "agent_tokens")
-        close(out["tokens"].values["lane"][lanes], expected["lane_tokens"], "lane_tokens")
+        if batched:
+            close(out["tokens"].values["history"][agents], expected["agent_tokens"], "agent_tokens")
+            close(out["tokens"].values["lane"][lanes], expected["lane_tokens"], "lane_tokens")
         trajectories, logits = out["prediction"].trajectories[agents], out["prediction"].logits[agents]
         close(trajectories[0], expected["y_hat"], "y_hat")
         close(logits[0], expected["pi"], "pi")
@@ -186,7 +189,7 @@ def test_a_wrong_weight_mapping_changes_the_outputs(golden: dict) -> None:
     weights = dict(golden["state_dict"])
     a, b = "blocks.0.attn.out_proj.weight", "blocks.1.attn.out_proj.weight"
     weights[a], weights[b] = weights[b], weights[a]
-    out = forecast(forecast_model(weights), batch_of(golden, (0,)))
+    out = forecast(forecast_model(weights), batch_of(golden, (0,)), with_tokens=False)
     assert float((out["prediction"].trajectories[0] - golden["cases"][0]["y_hat"]).abs().max()) > 100 * TOLERANCE
 
 
