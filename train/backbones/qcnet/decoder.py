@@ -7,7 +7,8 @@ relative encodings taken against that pose:
 - pl2m: polygons within `pl2m_radius`, a2m: agents valid at the current step within `a2m_radius` (their states at
   the current step), m2m: the other queries of the same agent.
 Only agents observed at the current step get edges (QCNet's test-time rule; its training rule, "has a label",
-would make the output depend on the future). Graphs are built once per agent and repeated for the K queries.
+would make the output depend on the future), under parity=official too. Graphs are built once per agent and
+repeated for the K queries.
 
 Proposal: R recurrent steps; each emits ceil(F/R) steps of displacement and scale for every query (the last chunk
 cut to F), summed into positions (cumsum); scales are cumsums of elu + 1, plus 0.1. Refinement: the detached
@@ -22,6 +23,7 @@ from dataclasses import dataclass
 
 import torch
 from smartpretrain.train.backbones.layers.graph import radius
+from smartpretrain.train.backbones.parity import DEFAULT_PARITY
 from smartpretrain.train.backbones.qcnet.features import QCNetBatch
 from smartpretrain.train.backbones.qcnet.layers import AttentionLayer, FourierEmbedding, mlp_layer
 from smartpretrain.train.backbones.qcnet.relative import ANGLE_COLUMNS, relative_encoding
@@ -42,7 +44,9 @@ class SceneGraph:
     query_agents: torch.Tensor  # bool [N]: agents whose queries read the scene
 
 
-def scene_graph(batch: QCNetBatch, num_t2m_steps: int, pl2m_radius: float, a2m_radius: float) -> SceneGraph:
+def scene_graph(batch: QCNetBatch, num_t2m_steps: int, pl2m_radius: float, a2m_radius: float,
+                guarded: bool = True) -> SceneGraph:
+    """The queries' context edges; `guarded` as relative.angle_between's (False under parity=official)."""
     n, h = batch.step_valid.shape
     active = batch.current_valid
     steps = torch.arange(h, device=active.device)
@@ -50,14 +54,15 @@ def scene_graph(batch: QCNetBatch, num_t2m_steps: int, pl2m_radius: float, a2m_r
     agent, step = src_mask.nonzero(as_tuple=True)
     t2m = torch.stack([agent * h + step, agent])
     r_t2m = relative_encoding(batch.positions.reshape(-1, 2), batch.headings.reshape(-1), batch.origin,
-                              batch.heading, t2m, time_delta=step - (h - 1))
+                              batch.heading, t2m, time_delta=step - (h - 1), guarded=guarded)
     pl2m = radius(batch.pl_position, batch.origin, pl2m_radius, batch.pl_batch, batch.agent_batch,
                   dst_mask=active, num_groups=batch.num_scenes)
-    r_pl2m = relative_encoding(batch.pl_position, batch.pl_orientation, batch.origin, batch.heading, pl2m)
+    r_pl2m = relative_encoding(batch.pl_position, batch.pl_orientation, batch.origin, batch.heading, pl2m,
+                               guarded=guarded)
     a2m = radius(batch.origin, batch.origin, a2m_radius, batch.agent_batch, batch.agent_batch,
                  src_mask=batch.step_valid[:, -1], dst_mask=active, num_groups=batch.num_scenes)
     a2m = a2m[:, a2m[0] != a2m[1]]
-    r_a2m = relative_encoding(batch.origin, batch.heading, batch.origin, batch.heading, a2m)
+    r_a2m = relative_encoding(batch.origin, batch.heading, batch.origin, batch.heading, a2m, guarded=guarded)
     return SceneGraph(t2m, r_t2m, pl2m, r_pl2m, a2m, r_a2m, active)
 
 
@@ -118,11 +123,11 @@ class QueryContext:
 class RelativeEmbeddings(nn.Module):
     """The Fourier embeddings of a decoder's three relative encodings (t2m, pl2m, a2m)."""
 
-    def __init__(self, dim: int, num_bands: int, periodic_angles: bool) -> None:
+    def __init__(self, dim: int, num_bands: int, periodic_angles: bool, snap_angles: bool = True) -> None:
         super().__init__()
-        self.r_t2m_emb = FourierEmbedding(4, dim, num_bands, ANGLE_COLUMNS, periodic_angles)
-        self.r_pl2m_emb = FourierEmbedding(3, dim, num_bands, ANGLE_COLUMNS, periodic_angles)
-        self.r_a2m_emb = FourierEmbedding(3, dim, num_bands, ANGLE_COLUMNS, periodic_angles)
+        self.r_t2m_emb = FourierEmbedding(4, dim, num_bands, ANGLE_COLUMNS, periodic_angles, snap_angles)
+        self.r_pl2m_emb = FourierEmbedding(3, dim, num_bands, ANGLE_COLUMNS, periodic_angles, snap_angles)
+        self.r_a2m_emb = FourierEmbedding(3, dim, num_bands, ANGLE_COLUMNS, periodic_angles, snap_angles)
 
     def context(self, graph: SceneGraph, x_a: torch.Tensor, x_pl: torch.Tensor, k: int) -> QueryContext:
         t2m, r_t2m = _per_query(graph.t2m, self.r_t2m_emb(graph.r_t2m), k)
@@ -146,13 +151,14 @@ class QCNetDecoder(nn.Module):
     """K mode queries → proposed and refined Laplace trajectories in each agent's frame + mode logits."""
 
     def __init__(self, dim: int, num_heads: int, head_dim: int, num_bands: int, num_layers: int, dropout: float,
-                 future_steps: int, num_modes: int, num_recurrent_steps: int, periodic_angles: bool = True) -> None:
+                 future_steps: int, num_modes: int, num_recurrent_steps: int, periodic_angles: bool = True,
+                 parity: str = DEFAULT_PARITY) -> None:
         super().__init__()
         self.dim, self.future_steps, self.num_modes = dim, future_steps, num_modes
         self.num_recurrent_steps = num_recurrent_steps
         self.chunk = math.ceil(future_steps / num_recurrent_steps)
         self.mode_emb = nn.Embedding(num_modes, dim)
-        self.relative = RelativeEmbeddings(dim, num_bands, periodic_angles)
+        self.relative = RelativeEmbeddings(dim, num_bands, periodic_angles, parity != "official")
         self.y_emb = FourierEmbedding(2, dim, num_bands)
         self.traj_emb = nn.GRU(dim, dim, num_layers=1, bias=True)
         self.traj_emb_h0 = nn.Parameter(torch.zeros(1, dim))
@@ -189,11 +195,11 @@ class SSLDecoder(nn.Module):
     each of the R recurrent steps, concatenated → [N, R·D]. No output heads, no refinement."""
 
     def __init__(self, dim: int, num_heads: int, head_dim: int, num_bands: int, num_layers: int, dropout: float,
-                 num_recurrent_steps: int, periodic_angles: bool = True) -> None:
+                 num_recurrent_steps: int, periodic_angles: bool = True, parity: str = DEFAULT_PARITY) -> None:
         super().__init__()
         self.num_recurrent_steps = num_recurrent_steps
         self.mode_emb = nn.Embedding(1, dim)
-        self.relative = RelativeEmbeddings(dim, num_bands, periodic_angles)
+        self.relative = RelativeEmbeddings(dim, num_bands, periodic_angles, parity != "official")
         self.propose = QueryStage(dim, num_heads, head_dim, dropout, num_layers)
 
     def forward(self, graph: SceneGraph, x_a: torch.Tensor, x_pl: torch.Tensor) -> torch.Tensor:

@@ -9,30 +9,26 @@ Graphs (edge j → i, built here from the batch in plain torch, ../layers/graph.
 - polygon → agent step: polygons within `pl2a_radius` of the agent's position at that step.
 - agent → agent at the same step: both valid, closer than `a2a_radius`.
 Agent steps are rows n·H + t of the [N·H, D] state, agent-major throughout (no transposes between blocks).
+`parity` (../parity.py): "official" sizes the type embeddings by the official vocabularies (vocabulary.py),
+embeds angles as raw values without the ±π snap and takes angles with the official atan2 (no 1 mm guard).
 """
 
 from __future__ import annotations
 
 import torch
 from smartpretrain.train.backbones.layers.graph import radius, radius_graph
+from smartpretrain.train.backbones.parity import DEFAULT_PARITY
 from smartpretrain.train.backbones.qcnet.features import QCNetBatch
 from smartpretrain.train.backbones.qcnet.layers import AttentionLayer, FourierEmbedding
-from smartpretrain.train.backbones.qcnet.polygons import (
-    NUM_INTERSECTION,
-    NUM_POINT_TYPES,
-    NUM_POLYGON_TYPES,
-    NUM_RELATIONS,
-    NUM_SIDES,
-)
+from smartpretrain.train.backbones.qcnet.polygons import NUM_POLYGON_TYPES, NUM_RELATIONS, NUM_SIDES
 from smartpretrain.train.backbones.qcnet.relative import (
     AGENT_FEATURE_ANGLES,
     ANGLE_COLUMNS,
     angle_between,
     relative_encoding,
 )
+from smartpretrain.train.backbones.qcnet.vocabulary import vocabulary
 from torch import nn
-
-NUM_AGENT_TYPES = 11  # schema AgentType
 
 
 def _merge_typed(radius_edges: torch.Tensor, typed_edges: torch.Tensor, typed: torch.Tensor,
@@ -50,18 +46,20 @@ class MapEncoder(nn.Module):
     """Polygon embeddings [L, D] from point → polygon and polygon → polygon attention."""
 
     def __init__(self, dim: int, num_heads: int, head_dim: int, num_bands: int, num_layers: int, dropout: float,
-                 pl2pl_radius: float, periodic_angles: bool = True) -> None:
+                 pl2pl_radius: float, periodic_angles: bool = True, parity: str = DEFAULT_PARITY) -> None:
         super().__init__()
         self.pl2pl_radius = pl2pl_radius
-        self.type_pt_emb = nn.Embedding(NUM_POINT_TYPES, dim)
+        self.guarded = parity != "official"
+        codes = vocabulary(parity)
+        self.type_pt_emb = nn.Embedding(codes.num_point_types, dim)
         self.side_pt_emb = nn.Embedding(NUM_SIDES, dim)
         self.type_pl_emb = nn.Embedding(NUM_POLYGON_TYPES, dim)
-        self.int_pl_emb = nn.Embedding(NUM_INTERSECTION, dim)
+        self.int_pl_emb = nn.Embedding(codes.num_intersection, dim)
         self.type_pl2pl_emb = nn.Embedding(NUM_RELATIONS, dim)
         self.x_pt_emb = FourierEmbedding(1, dim, num_bands)
         self.x_pl_emb = FourierEmbedding(0, dim, num_bands)
-        self.r_pt2pl_emb = FourierEmbedding(3, dim, num_bands, ANGLE_COLUMNS, periodic_angles)
-        self.r_pl2pl_emb = FourierEmbedding(3, dim, num_bands, ANGLE_COLUMNS, periodic_angles)
+        self.r_pt2pl_emb = FourierEmbedding(3, dim, num_bands, ANGLE_COLUMNS, periodic_angles, self.guarded)
+        self.r_pl2pl_emb = FourierEmbedding(3, dim, num_bands, ANGLE_COLUMNS, periodic_angles, self.guarded)
         self.pt2pl_layers = nn.ModuleList(
             AttentionLayer(dim, num_heads, head_dim, dropout, bipartite=True, has_pos_emb=True)
             for _ in range(num_layers))
@@ -77,11 +75,11 @@ class MapEncoder(nn.Module):
         points = torch.arange(batch.pt_polygon.shape[0], device=x_pt.device)
         edge_pt2pl = torch.stack([points, batch.pt_polygon])
         r_pt2pl = self.r_pt2pl_emb(relative_encoding(batch.pt_position, batch.pt_orientation, batch.pl_position,
-                                                     batch.pl_orientation, edge_pt2pl))
+                                                     batch.pl_orientation, edge_pt2pl, guarded=self.guarded))
         near = radius_graph(batch.pl_position, self.pl2pl_radius, batch.pl_batch, num_groups=batch.num_scenes)
         edge_pl2pl, relation = _merge_typed(near, batch.pl_edge_index, batch.pl_edge_type, num_pl)
         r_pl2pl = self.r_pl2pl_emb(relative_encoding(batch.pl_position, batch.pl_orientation, batch.pl_position,
-                                                     batch.pl_orientation, edge_pl2pl),
+                                                     batch.pl_orientation, edge_pl2pl, guarded=self.guarded),
                                    [self.type_pl2pl_emb(relation)])
         for pt2pl, pl2pl in zip(self.pt2pl_layers, self.pl2pl_layers):
             x_pl = pt2pl((x_pt, x_pl), r_pt2pl, edge_pt2pl)
@@ -93,15 +91,18 @@ class AgentEncoder(nn.Module):
     """Per-step agent embeddings [N, H, D] from temporal, map → agent and agent → agent attention."""
 
     def __init__(self, dim: int, num_heads: int, head_dim: int, num_bands: int, num_layers: int, dropout: float,
-                 time_span: int, pl2a_radius: float, a2a_radius: float, periodic_angles: bool = True) -> None:
+                 time_span: int, pl2a_radius: float, a2a_radius: float, periodic_angles: bool = True,
+                 parity: str = DEFAULT_PARITY) -> None:
         super().__init__()
         self.dim, self.time_span = dim, time_span
         self.pl2a_radius, self.a2a_radius = pl2a_radius, a2a_radius
-        self.type_a_emb = nn.Embedding(NUM_AGENT_TYPES, dim)
-        self.x_a_emb = FourierEmbedding(4, dim, num_bands, AGENT_FEATURE_ANGLES, periodic_angles)
-        self.r_t_emb = FourierEmbedding(4, dim, num_bands, ANGLE_COLUMNS, periodic_angles)
-        self.r_pl2a_emb = FourierEmbedding(3, dim, num_bands, ANGLE_COLUMNS, periodic_angles)
-        self.r_a2a_emb = FourierEmbedding(3, dim, num_bands, ANGLE_COLUMNS, periodic_angles)
+        self.guarded = parity != "official"
+        self.type_a_emb = nn.Embedding(vocabulary(parity).num_agent_types, dim)
+        snap = self.guarded
+        self.x_a_emb = FourierEmbedding(4, dim, num_bands, AGENT_FEATURE_ANGLES, periodic_angles, snap)
+        self.r_t_emb = FourierEmbedding(4, dim, num_bands, ANGLE_COLUMNS, periodic_angles, snap)
+        self.r_pl2a_emb = FourierEmbedding(3, dim, num_bands, ANGLE_COLUMNS, periodic_angles, snap)
+        self.r_a2a_emb = FourierEmbedding(3, dim, num_bands, ANGLE_COLUMNS, periodic_angles, snap)
         self.t_attn_layers = nn.ModuleList(
             AttentionLayer(dim, num_heads, head_dim, dropout, bipartite=False, has_pos_emb=True)
             for _ in range(num_layers))
@@ -137,21 +138,22 @@ class AgentEncoder(nn.Module):
         # Only a valid step has a motion vector (both ends observed); elsewhere it would be an absolute position.
         motion = motion * mask.unsqueeze(-1)
         vel = batch.velocities.reshape(-1, 2)
-        features = torch.stack([motion.norm(dim=-1), angle_between(head, motion), vel.norm(dim=-1),
-                                angle_between(head, vel)], dim=-1)
+        features = torch.stack([motion.norm(dim=-1), angle_between(head, motion, self.guarded), vel.norm(dim=-1),
+                                angle_between(head, vel, self.guarded)], dim=-1)
         x_a = self.x_a_emb(features, [self.type_a_emb(batch.agent_type).repeat_interleave(h, dim=0)])
 
         edge_t, gap = self.temporal_edges(batch.step_valid)
-        r_t = self.r_t_emb(relative_encoding(pos, head, pos, head, edge_t, time_delta=-gap))
+        r_t = self.r_t_emb(relative_encoding(pos, head, pos, head, edge_t, time_delta=-gap, guarded=self.guarded))
 
         step_group = batch.agent_batch.repeat_interleave(h)
         edge_pl2a = radius(batch.pl_position, pos, self.pl2a_radius, batch.pl_batch, step_group, dst_mask=mask,
                            num_groups=batch.num_scenes)
-        r_pl2a = self.r_pl2a_emb(relative_encoding(batch.pl_position, batch.pl_orientation, pos, head, edge_pl2a))
+        r_pl2a = self.r_pl2a_emb(relative_encoding(batch.pl_position, batch.pl_orientation, pos, head, edge_pl2a,
+                                                   guarded=self.guarded))
         # agent → agent at the same step: one group per (scene, step)
         same_step = step_group * h + torch.arange(h, device=pos.device).repeat(n)
         edge_a2a = radius_graph(pos, self.a2a_radius, same_step, mask=mask, num_groups=batch.num_scenes * h)
-        r_a2a = self.r_a2a_emb(relative_encoding(pos, head, pos, head, edge_a2a))
+        r_a2a = self.r_a2a_emb(relative_encoding(pos, head, pos, head, edge_a2a, guarded=self.guarded))
 
         for t_attn, pl2a, a2a in zip(self.t_attn_layers, self.pl2a_attn_layers, self.a2a_attn_layers):
             x_a = t_attn(x_a, r_t, edge_t)

@@ -18,6 +18,11 @@ Decisions (QCNet's preprocessing is for AV2; these keep its meaning on every dat
 - Labels: steps current_step+1 .. current_step+F that the scenario holds, in the agent frame, valid only where
   observed and the agent is observed at the current step (QCNet's predict mask). A pre-training window has none.
 - Map: polygons.py (typed polylines and edges → polygons, points and typed polygon edges), the whole map.
+- Categorical codes (agent, point types, intersection flag): vocabulary.py, per parity mode (`parity="official"`:
+  the official AV2 codes, what the official embedding tables are indexed by). The data rules above are the same
+  under both modes; they equal the official preprocessing's on AV2 (tests/train/backbones/qcnet/
+  test_qcnet_golden.py compares them), except that an agent observed at the current step gets queries whether or
+  not it has a future label (the official rule reads the labels; model.py).
 """
 
 from __future__ import annotations
@@ -28,7 +33,9 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 from smartpretrain.schema import Scenario
+from smartpretrain.train.backbones.parity import DEFAULT_PARITY
 from smartpretrain.train.backbones.qcnet.polygons import map_polygons
+from smartpretrain.train.backbones.qcnet.vocabulary import vocabulary
 from smartpretrain.train.backbones.tensor_fields import TensorFields
 from smartpretrain.train.frames import to_agent_frame
 
@@ -50,7 +57,7 @@ class QCNetTensors(TensorFields):
     velocities: torch.Tensor  # float32 [N, H, 2]
     valid: torch.Tensor  # bool [N, H] observed
     step_valid: torch.Tensor  # bool [N, H] observed at the step and the one before (encoder mask)
-    agent_type: torch.Tensor  # int64 [N] AgentType
+    agent_type: torch.Tensor  # int64 [N] AgentType (official codes under parity=official: vocabulary.py)
     origin: torch.Tensor  # float32 [N, 2] agent frame origin
     heading: torch.Tensor  # float32 [N] agent frame heading
     current_valid: torch.Tensor  # bool [N]
@@ -111,8 +118,9 @@ def _fill_headings(heading: np.ndarray, has: np.ndarray, positions: np.ndarray, 
 
 
 def featurize(scenario: Scenario, history_steps: int, future_steps: int,
-              max_boundary_offset_m: float = 5.0) -> QCNetSample:
+              max_boundary_offset_m: float = 5.0, parity: str = DEFAULT_PARITY) -> QCNetSample:
     """One scenario (window or downstream sample) → QCNetSample (module doc)."""
+    codes = vocabulary(parity)
     horizon = scenario.valid.shape[1]
     current = scenario.current_step
     steps = np.arange(current - history_steps + 1, current + 1)
@@ -158,7 +166,7 @@ def featurize(scenario: Scenario, history_steps: int, future_steps: int,
     y = to_agent_frame(future_xy, origin, heading) if n else np.zeros((0, future_steps, 2), np.float32)
     y[~y_valid] = 0.0
 
-    polygons = map_polygons(scenario, max_boundary_offset_m)
+    polygons = map_polygons(scenario, max_boundary_offset_m, parity)
 
     def t(array: np.ndarray, dtype: torch.dtype | None = None) -> torch.Tensor:
         tensor = torch.from_numpy(np.ascontiguousarray(array))
@@ -172,7 +180,7 @@ def featurize(scenario: Scenario, history_steps: int, future_steps: int,
         velocities=t(velocities, torch.float32),
         valid=t(valid),
         step_valid=t(step_valid),
-        agent_type=t(scenario.agent_type[rows].astype(np.int64)),
+        agent_type=t(codes.agent_codes[scenario.agent_type[rows].astype(np.int64)]),
         origin=t(origin, torch.float32),
         heading=t(heading, torch.float32),
         current_valid=t(current_valid.copy()),
@@ -181,11 +189,11 @@ def featurize(scenario: Scenario, history_steps: int, future_steps: int,
         pl_position=t(polygons.position),
         pl_orientation=t(polygons.orientation),
         pl_type=t(polygons.polygon_type),
-        pl_intersection=t(polygons.intersection),
+        pl_intersection=t(codes.intersection_codes[polygons.intersection]),
         pt_position=t(polygons.point_position),
         pt_orientation=t(polygons.point_orientation),
         pt_magnitude=t(polygons.point_magnitude),
-        pt_type=t(polygons.point_type),
+        pt_type=t(codes.point_codes[polygons.point_type]),
         pt_side=t(polygons.point_side),
         pt_polygon=t(polygons.point_polygon),
         pl_edge_index=t(polygons.edge_index),

@@ -9,9 +9,9 @@ import torch
 from smartpretrain.train.backbones.layers.graph import scatter_sum, segment_softmax, take
 from torch import nn
 
-# Angles within this of ±π are read as -π when angles are embedded as plain numbers (periodic_angles=False, the
-# official embedding): π and -π, the same direction, embed far apart there, exactly opposite directions are
-# common (a crossing's two walking directions) and rounding would put them on either side.
+# Angles within this of ±π are read as -π when angles are embedded as plain numbers (periodic_angles=False under
+# parity=project): π and -π, the same direction, embed far apart there, exactly opposite directions are common (a
+# crossing's two walking directions) and rounding would put them on either side. parity=official does not snap.
 ANGLE_SNAP = 1e-4
 
 
@@ -27,15 +27,16 @@ class FourierEmbedding(nn.Module):
     official features of a raw angle jump there, so a direction straight behind an agent (θ ≈ ±π: every past
     position of an agent driving straight, seen from its heading) embeds one of two far-apart ways depending on
     float rounding, and the model's output depends on how the scene is rotated. The MLP shapes are the same either
-    way; learnt frequencies exist only for the inputs that use them.
+    way; learnt frequencies exist only for the inputs that use them. Without `periodic_angles`, angles within
+    ANGLE_SNAP of ±π are read as -π unless `snap_angles` is off (the official embedding: the raw value).
     """
 
     def __init__(self, input_dim: int, dim: int, num_bands: int, angles: tuple[int, ...] = (),
-                 periodic_angles: bool = True) -> None:
+                 periodic_angles: bool = True, snap_angles: bool = True) -> None:
         super().__init__()
         self.input_dim = input_dim
         self.periodic = tuple(i for i in angles if periodic_angles)
-        self.snapped = tuple(i for i in angles if not periodic_angles)
+        self.snapped = tuple(i for i in angles if not periodic_angles and snap_angles)
         self.learnt = tuple(i for i in range(input_dim) if i not in self.periodic)
         self.freqs = nn.Embedding(len(self.learnt), num_bands) if self.learnt else None
         if self.periodic:

@@ -18,6 +18,15 @@ What each contract method is here:
 - `has_labels` = QCNet's predict mask: every agent observed at the current step with a label.
 Recurrent steps split the future into R chunks of ceil(F/R) steps (the last cut): F = 60 gives the official 3 × 20,
 and F = 30 (AV1) or 80 (WOMD) work with the same R. `num_t2m_steps` is capped at the history length.
+
+`parity` (../parity.py): "project" (default) = this project's deviations (README "Where this differs"): angles
+through the circle's own Fourier basis (`periodic_angles`), a 1 mm guard on vector angles. "official" turns them
+all off: raw-angle Fourier features with the official learnt frequencies and no ±π snap, the official
+atan2(c × v, c · v) angle, and the official vocabularies (vocabulary.py), so that `qcnet` has the official
+7,660,673 parameters and official checkpoints load by name (official.py). `periodic_angles` None follows the
+parity; False under "project" is the raw embedding with angles within 1e-4 of ±π read as -π (layers.py), True
+under "official" is refused. Under both, queries read the scene for the agents observed at the current step: the
+official query rule (the agent has a future label) would read the future.
 """
 
 from __future__ import annotations
@@ -29,6 +38,7 @@ import torch
 from smartpretrain.schema import Scenario
 from smartpretrain.train.backbones.base import AgentIndex, Backbone, Prediction
 from smartpretrain.train.backbones.layers.init import init_weights
+from smartpretrain.train.backbones.parity import DEFAULT_PARITY, check_parity
 from smartpretrain.train.backbones.qcnet.decoder import QCNetDecoder, SceneGraph, SSLDecoder, scene_graph
 from smartpretrain.train.backbones.qcnet.encoder import AgentEncoder, MapEncoder
 from smartpretrain.train.backbones.qcnet.features import LABEL_FIELDS, QCNetBatch, QCNetSample, collate, featurize
@@ -94,7 +104,8 @@ class QCNet(Backbone):
         a2m_radius: float = 150.0,
         max_boundary_offset_m: float = 5.0,
         ssl_embedding: str = "agent",
-        periodic_angles: bool = True,
+        periodic_angles: bool | None = None,
+        parity: str = DEFAULT_PARITY,
     ) -> None:
         super().__init__(history_steps=history_steps, future_steps=future_steps, num_modes=num_modes,
                          embed_dim=embed_dim)
@@ -103,13 +114,18 @@ class QCNet(Backbone):
         if num_recurrent_steps < 1 or num_recurrent_steps > future_steps:
             raise ValueError(f"num_recurrent_steps must be in [1, future_steps={future_steps}], "
                              f"got {num_recurrent_steps}")
+        self.parity = check_parity(parity, "qcnet")
+        official = parity == "official"
+        if official and periodic_angles:
+            raise ValueError("qcnet: periodic_angles=true is a project deviation; parity=official embeds raw angles")
+        periodic_angles = not official if periodic_angles is None else periodic_angles
         self.ssl_embedding_kind = ssl_embedding
         self.num_recurrent_steps = num_recurrent_steps
         self.max_boundary_offset_m = max_boundary_offset_m
         self.num_t2m_steps = min(num_t2m_steps, history_steps)
         self.pl2m_radius, self.a2m_radius = pl2m_radius, a2m_radius
         common = dict(dim=embed_dim, num_heads=num_heads, head_dim=head_dim, num_bands=num_freq_bands,
-                      dropout=dropout, periodic_angles=periodic_angles)
+                      dropout=dropout, periodic_angles=periodic_angles, parity=parity)
         self.map_encoder = MapEncoder(num_layers=num_map_layers, pl2pl_radius=pl2pl_radius, **common)
         self.agent_encoder = AgentEncoder(num_layers=num_agent_layers, time_span=time_span, pl2a_radius=pl2a_radius,
                                           a2a_radius=a2a_radius, **common)
@@ -124,7 +140,7 @@ class QCNet(Backbone):
     # --- data ----------------------------------------------------------------------------------------------
 
     def featurize(self, scenario: Scenario) -> QCNetSample:
-        return featurize(scenario, self.history_steps, self.future_steps, self.max_boundary_offset_m)
+        return featurize(scenario, self.history_steps, self.future_steps, self.max_boundary_offset_m, self.parity)
 
     def collate(self, samples: Sequence[QCNetSample]) -> QCNetBatch:
         return collate(samples)
@@ -150,7 +166,8 @@ class QCNet(Backbone):
         return self.agent_encoder(batch, x_pl), x_pl
 
     def _graph(self, batch: QCNetBatch) -> SceneGraph:
-        return scene_graph(batch, self.num_t2m_steps, self.pl2m_radius, self.a2m_radius)
+        return scene_graph(batch, self.num_t2m_steps, self.pl2m_radius, self.a2m_radius,
+                           guarded=self.parity != "official")
 
     def encode(self, batch: QCNetBatch) -> torch.Tensor:
         """Agent encoder states at the current step [N, D]."""

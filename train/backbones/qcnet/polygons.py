@@ -11,13 +11,19 @@ so a map gives the model whatever it has:
   mark type, or ROAD_EDGE for a road edge). A boundary may be a long road line shared by many lanes (WOMD), so only
   its segments starting within `max_boundary_offset_m` of the lane's centreline are the lane's. Polygon type from
   the lane type (bike, bus, else vehicle), intersection flag from `is_intersection`.
-- Two polygons per CROSSWALK outline, one per walking direction (as the official preprocessing does): the outline
-  forward and reversed, points of point type CROSSWALK, polygon type PEDESTRIAN, intersection "none".
+- Two polygons per CROSSWALK, one per walking direction, built as the official preprocessing builds them from a
+  crossing's two long edges (crosswalk.py): at the midpoint of the edges' starts heading to the midpoint of their
+  ends, and back; points = both edges (point type CROSSWALK, sides LEFT / RIGHT as seen walking that way) and a
+  centre line between them (CENTERLINE, side CENTER); polygon type PEDESTRIAN, intersection "none". All forward
+  polygons come after the lanes, then all backward ones (the official order).
 - Typed polygon edges from the schema's edges between two centrelines (PREDECESSOR, SUCCESSOR, LEFT_NEIGHBOR,
   RIGHT_NEIGHBOR): the message goes from the related lane to the lane that names it, typed with the relation.
   Untyped edges come from the radius graph in the model.
+- Point order inside a lane polygon: centreline, then its boundaries (`parity="project"`); left boundary, right
+  boundary, centreline (`parity="official"`, the official order; the model does not depend on it).
 - Everything else (drivable areas, stop signs, speed bumps, driveways, unattached road lines) QCNet does not read.
-  A centreline of one point has no direction and is left out.
+  A centreline of one point has no direction and is left out, as is a crossing outline with fewer than four
+  corners (no two edges).
 
 So AV2 gives lane polygons with both boundaries and crossings; AV1 gives centreline-only lanes with their four lane
 relations and no crossings; WOMD gives lanes with the road lines and road edges its boundary links name, crossings
@@ -26,10 +32,13 @@ and lane relations. Nothing here depends on the dataset's name.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 from smartpretrain.schema import EdgeType, LaneType, MarkType, PolylineType, Scenario
+from smartpretrain.train.backbones.parity import DEFAULT_PARITY, check_parity
+from smartpretrain.train.backbones.qcnet.crosswalk import crossing, split_outline
 
 # Point types: the schema's mark types, then three of QCNet's own.
 POINT_ROAD_EDGE = len(MarkType)
@@ -84,8 +93,23 @@ def _polygon_type(lane_type: int) -> int:
     return POLYGON_VEHICLE
 
 
-def map_polygons(scenario: Scenario, max_boundary_offset_m: float = 5.0) -> MapPolygons:
+def _add_walk(start: np.ndarray, end: np.ndarray, lines: tuple[np.ndarray, np.ndarray, np.ndarray],
+              pose_xy: list, pose_theta: list, pl_type: list, pl_int: list, add_points: Callable) -> None:
+    """One walking direction of a crossing: pose at `start` towards `end`; `lines` = (left, right, centre)."""
+    pose_xy.append(start[:2])
+    pose_theta.append(np.arctan2(end[1] - start[1], end[0] - start[0]))
+    pl_type.append(POLYGON_PEDESTRIAN)
+    pl_int.append(INTERSECTION_NONE)
+    for line, point_type, side in zip(lines, (POINT_CROSSWALK, POINT_CROSSWALK, POINT_CENTERLINE),
+                                      (SIDE_LEFT, SIDE_RIGHT, SIDE_CENTER)):
+        starts, vectors = _segments(line[:, :2])
+        add_points(starts, vectors, point_type, side)
+
+
+def map_polygons(scenario: Scenario, max_boundary_offset_m: float = 5.0,
+                 parity: str = DEFAULT_PARITY) -> MapPolygons:
     """The scenario's map as QCNet polygons (module doc for every rule)."""
+    official_order = check_parity(parity, "qcnet") == "official"
     points_xy = scenario.map_points[:, :2].astype(np.float64)
     offsets = scenario.polyline_offsets.astype(np.int64)
     kinds = scenario.polyline_type
@@ -119,26 +143,30 @@ def map_polygons(scenario: Scenario, max_boundary_offset_m: float = 5.0) -> MapP
         pose_theta.append(np.arctan2(vectors[0, 1], vectors[0, 0]))
         pl_type.append(_polygon_type(int(scenario.lane_type[k])))
         pl_int.append(INTERSECTION_YES if scenario.is_intersection[k] else INTERSECTION_NO)
-        add_points(starts, vectors, POINT_CENTERLINE, SIDE_CENTER)
-        for b, side in boundaries.get(int(k), []):
+        if not official_order:
+            add_points(starts, vectors, POINT_CENTERLINE, SIDE_CENTER)
+        linked = boundaries.get(int(k), [])
+        for b, side in sorted(linked, key=lambda item: item[1]) if official_order else linked:
             if len(lines[b]) < 2:
                 continue
             b_starts, b_vectors = _segments(lines[b])
             keep = _near(b_starts, centre, max_boundary_offset_m)
             point_type = POINT_ROAD_EDGE if kinds[b] == PolylineType.ROAD_EDGE else int(scenario.mark_type[b])
             add_points(b_starts[keep], b_vectors[keep], point_type, side)
+        if official_order:
+            add_points(starts, vectors, POINT_CENTERLINE, SIDE_CENTER)
 
+    crossings = []
     for k in np.flatnonzero(kinds == PolylineType.CROSSWALK):
-        outline = lines[k]
-        if len(outline) < 2:
-            continue
-        for walk in (outline, outline[::-1]):
-            starts, vectors = _segments(walk)
-            pose_xy.append(walk[0])
-            pose_theta.append(np.arctan2(vectors[0, 1], vectors[0, 0]))
-            pl_type.append(POLYGON_PEDESTRIAN)
-            pl_int.append(INTERSECTION_NONE)
-            add_points(starts, vectors, POINT_CROSSWALK, SIDE_CENTER)
+        sides = split_outline(scenario.map_points[offsets[k]:offsets[k + 1]].astype(np.float64))
+        if sides is not None:
+            crossings.append(crossing(*sides))
+    for walk in crossings:  # start → end, then every crossing again end → start
+        _add_walk(walk.start, walk.end, (walk.left, walk.right, walk.centre), pose_xy, pose_theta, pl_type, pl_int,
+                  add_points)
+    for walk in crossings:
+        _add_walk(walk.end, walk.start, (walk.right[::-1], walk.left[::-1], walk.centre[::-1]), pose_xy,
+                  pose_theta, pl_type, pl_int, add_points)
 
     src, dst, rel = [], [], []
     for (a, b), kind in zip(edges, etypes):

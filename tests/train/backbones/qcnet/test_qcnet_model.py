@@ -100,6 +100,36 @@ def test_parameter_count_matches_official() -> None:
     assert all(p.requires_grad for p in net.decoder.parameters())
 
 
+def test_parity_official_has_the_official_shapes() -> None:
+    """parity=official: the official count exactly (raw-angle learnt frequencies, the official vocabularies); the
+    switch is checked, and periodic angles cannot be asked for with it."""
+    official = build("qcnet", parity="official")
+    assert official.supervised_parameter_count() == OFFICIAL_PARAMETERS
+    assert official.map_encoder.type_pt_emb.num_embeddings == 17
+    assert official.agent_encoder.type_a_emb.num_embeddings == 10
+    assert official.agent_encoder.r_t_emb.freqs.weight.shape == (4, 64)  # learnt frequencies for every input
+    with pytest.raises(ValueError, match="parity must be one of project, official"):
+        build("qcnet32", parity="paper")
+    with pytest.raises(ValueError, match="periodic_angles"):
+        build("qcnet32", parity="official", periodic_angles=True)
+    assert build("qcnet32").parity == "project"
+
+
+@pytest.mark.parametrize("dataset", ["argoverse2", "argoverse1", "waymo"])
+def test_parity_official_reads_every_dataset(scenes: dict[str, Scenario], dataset: str) -> None:
+    """The official vocabularies cover every schema value (WOMD's road edges and passing lines included)."""
+    torch.manual_seed(0)
+    scene = small(scenes[dataset])
+    net = build("qcnet32", future_steps=future_of(scene), parity="official").eval()
+    batch = net.collate([net.featurize(scene)])
+    assert int(batch.pt_type.max()) < net.map_encoder.type_pt_emb.num_embeddings
+    assert int(batch.agent_type.max()) < net.agent_encoder.type_a_emb.num_embeddings
+    assert set(batch.pl_intersection.tolist()) <= {0, 1, 2}
+    with torch.no_grad():
+        prediction = net(batch)
+    assert torch.isfinite(prediction.trajectories).all()
+
+
 # --- every dataset ---------------------------------------------------------------------------------------------
 
 @pytest.mark.parametrize("dataset", ["argoverse2", "argoverse1", "waymo"])
