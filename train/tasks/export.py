@@ -13,10 +13,11 @@ from pathlib import Path
 
 import torch
 from smartpretrain.train.backbones import Backbone
-from smartpretrain.train.runtime.run_folder import RunFolder, load_checkpoint
+from smartpretrain.train.runtime.run_folder import RunFolder, RunFolderError, load_checkpoint
 from smartpretrain.train.ssl.momentum import momentum_at
 
 ENCODER_FORMAT = "smartpretrain.encoder"
+ENCODER_FILE = "encoder.pt"  # its name inside a folder (`sp-train import-checkpoint`'s run folders)
 # `branch="auto"` takes the momentum encoder unless more than this share of it is still its random initialisation.
 MAX_INIT_WEIGHT = 0.5
 
@@ -92,7 +93,14 @@ class LoadReport:
 
 
 def read_encoder(path: Path | str) -> dict:
-    payload = torch.load(Path(path), map_location="cpu", weights_only=True)
+    """An encoder file, or a folder holding one as ENCODER_FILE (what `sp-train import-checkpoint` writes)."""
+    path = Path(path)
+    if path.is_dir():
+        if not (path / ENCODER_FILE).is_file():
+            raise RunFolderError(f"{path}: a folder without {ENCODER_FILE}; give an encoder file from `sp-train "
+                                 f"export-encoder` or a folder from `sp-train import-checkpoint`")
+        path = path / ENCODER_FILE
+    payload = torch.load(path, map_location="cpu", weights_only=True)
     if not isinstance(payload, dict) or payload.get("format") != ENCODER_FORMAT:
         raise ValueError(f"{path} is not a SmartPretrain encoder file (made by `sp-train export-encoder`)")
     return payload

@@ -79,6 +79,7 @@ def backbones() -> list[tuple[str, Any]]:
     out.append(("hivt frame_heading=native", lambda: build("hivt", frame_heading="native")))
     out.append(("hivt history 50", lambda: build("hivt", history_steps=50, future_steps=60)))
     out.append(("qcnet32", lambda: build("qcnet32")))
+    out.append(("qcnet32 parity=official", lambda: build("qcnet32", parity="official")))
     out.append(("tiny", lambda: TinyBackbone(history_steps=20, future_steps=30)))
     return out
 

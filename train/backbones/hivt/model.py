@@ -19,6 +19,10 @@ steps (the official preprocessing gives no label to an agent observed once, whos
 Which agents are scored is not the model's business (train/tasks/scoring.py).
 `frame_heading` (default "displacement", HiVT's rule; "native" = the dataset's measured heading where it has one):
 features.py's module doc.
+`parity` (../parity.py): "official" is accepted and is the same model as "project": HiVT has no documented
+deviation from the official network (the same layer shapes and computation: tests/train/backbones/hivt/
+test_hivt_golden.py matches the official modules built with parity=official), so official checkpoints load by name
+either way (official.py).
 """
 
 from __future__ import annotations
@@ -31,6 +35,7 @@ from smartpretrain.train.backbones.base import AgentIndex, Backbone, Prediction
 from smartpretrain.train.backbones.hivt.features import LABEL_FIELDS, HiVTBatch, HiVTSample, collate, featurize
 from smartpretrain.train.backbones.hivt.layers import GlobalInteractor, LocalEncoder, MLPDecoder
 from smartpretrain.train.backbones.layers.init import init_weights
+from smartpretrain.train.backbones.parity import DEFAULT_PARITY, check_parity
 from smartpretrain.train.runtime.precision import autocast_off, full_precision
 from torch import nn
 from torch.nn import functional as F
@@ -57,9 +62,11 @@ class HiVT(Backbone):
         min_scale: float = 1e-3,
         lane_spacing_m: float | None = None,
         frame_heading: str = "displacement",
+        parity: str = DEFAULT_PARITY,
     ) -> None:
         super().__init__(history_steps=history_steps, future_steps=future_steps, num_modes=num_modes,
                          embed_dim=embed_dim)
+        self.parity = check_parity(parity, "hivt")  # the same network under both (module doc)
         self.lane_spacing_m = lane_spacing_m
         self.frame_heading = frame_heading
         self.local_radius = local_radius

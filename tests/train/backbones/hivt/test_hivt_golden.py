@@ -1,6 +1,8 @@
-"""This project's HiVT-64 against the official HiVT modules' outputs on three scenes (../shared/golden, README there):
-the official weights mapped onto our module names, the official inputs given to the model as a HiVTBatch (not
-through featurize, whose frame choice is this project's own), and every output compared at float32 precision.
+"""This project's HiVT-64 (built with parity=official, the same network as the default) against the official HiVT
+modules' outputs on three scenes (../shared/golden, README there): the official weights mapped onto our module names
+by hivt/official.py (what `sp-train import-checkpoint --format hivt` uses), the official inputs given to the model as
+a HiVTBatch (not through featurize, whose frame choice is this project's own), and every output compared at float32
+precision.
 
 A bug that keeps the parameter count and the rotation invariance (e.g. neighbours in their own frame instead of
 the centre agent's, the gate reading the wrong input, the decoder's concatenation order) changes these numbers."""
@@ -13,33 +15,11 @@ import pytest
 import torch
 from smartpretrain.train.backbones.hivt import HiVT
 from smartpretrain.train.backbones.hivt.features import HiVTBatch
+from smartpretrain.train.backbones.hivt.official import OFFICIAL_CHECKPOINT
 from smartpretrain.train.backbones.layers.graph import radius
 
 GOLDEN = Path(__file__).resolve().parents[4] / ".." / "shared" / "golden" / "hivt64_official.pt"
 TOLERANCE = 1e-5
-
-# official name fragment -> ours (applied in order; the decoder's names are the same on both sides)
-RENAMES = (
-    ("local_encoder.aa_encoder.center_embed.embed.", "local_encoder.aa_encoder.center_embed.net."),
-    ("temporal_encoder.transformer_encoder.layers.", "temporal_encoder.layers."),
-    ("temporal_encoder.transformer_encoder.norm.", "temporal_encoder.norm."),
-    ("global_interactor.global_interactor_layers.", "global_interactor.layers."),
-    ("global_interactor.multihead_proj.", "decoder.multihead_proj."),  # ours: in the decoder, encode stays [N, D]
-)
-EMBEDDINGS = ("nbr_embed.", "lane_embed.", "rel_embed.")  # MultipleInputEmbedding: module_list/aggr_embed
-
-
-def our_name(name: str) -> str | None:
-    """The official state_dict name → this project's HiVT name (None: a buffer we do not keep)."""
-    if name.endswith("temporal_encoder.attn_mask"):
-        return None  # the causal mask, a constant here
-    for old, new in RENAMES:
-        name = name.replace(old, new)
-    for embedding in EMBEDDINGS:
-        name = name.replace(f"{embedding}module_list.", f"{embedding}inputs.")
-        name = name.replace(f"{embedding}aggr_embed.", f"{embedding}head.")
-    return name
-
 
 @pytest.fixture(scope="module")
 def golden() -> dict:
@@ -56,9 +36,8 @@ def model(golden: dict) -> HiVT:
         64, 20, 30, 6)
     hivt = HiVT(embed_dim=64, history_steps=20, future_steps=30, num_modes=6, num_heads=config["num_heads"],
                 num_temporal_layers=config["num_temporal_layers"], num_global_layers=config["num_global_layers"],
-                local_radius=float(config["local_radius"]))
-    mapped = {our_name(k): v for k, v in golden["state_dict"].items()}
-    mapped.pop(None, None)
+                local_radius=float(config["local_radius"]), parity="official")
+    mapped = OFFICIAL_CHECKPOINT.to_project(golden["state_dict"])  # the importer's mapping (hivt/official.py)
     own = hivt.state_dict()
     assert sorted(mapped) == sorted(own), "the name mapping does not cover both models"
     for name, value in mapped.items():
