@@ -1,5 +1,6 @@
-"""QCNet (Zhou et al., CVPR 2023): features.py + polygons.py (Scenario → sample → batch), layers.py + relative.py,
-encoder.py, decoder.py, loss.py, model.py (the Backbone), and here its presets and recipes in the registry.
+"""QCNet (Zhou et al., CVPR 2023): features.py + polygons.py + crosswalk.py + vocabulary.py (Scenario → sample →
+batch), layers.py + relative.py, encoder.py, decoder.py, loss.py, model.py (the Backbone; `parity=official`: the
+official network), official.py (official checkpoints), and here its presets and recipes in the registry.
 
 Presets: `qcnet` = the official AV2 model (50 history steps, 60 future, hidden 128, 8 heads of 16, 6 modes, 64
 Fourier bands, 1 map / 2 agent / 2 decoder layers, radii 150 / 50 / 50 / 150 / 150 m, time span 10, 30 t2m steps);

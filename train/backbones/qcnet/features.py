@@ -19,10 +19,11 @@ Decisions (QCNet's preprocessing is for AV2; these keep its meaning on every dat
   observed and the agent is observed at the current step (QCNet's predict mask). A pre-training window has none.
 - Map: polygons.py (typed polylines and edges → polygons, points and typed polygon edges), the whole map.
 - Categorical codes (agent, point types, intersection flag): vocabulary.py, per parity mode (`parity="official"`:
-  the official AV2 codes, what the official embedding tables are indexed by). The data rules above are the same
-  under both modes; they equal the official preprocessing's on AV2 (tests/train/backbones/qcnet/
-  test_qcnet_golden.py compares them), except that an agent observed at the current step gets queries whether or
-  not it has a future label (the official rule reads the labels; model.py).
+  the official AV2 codes, what the official embedding tables are indexed by). The rules above are the same under
+  both modes (the point order inside a lane polygon aside, polygons.py); with parity=official they give the
+  official preprocessing's inputs on AV2 (tests/train/backbones/qcnet/test_qcnet_golden.py compares them field by
+  field), except that an agent observed at the current step gets queries whether or not it has a future label
+  (the official rule reads the labels; model.py).
 """
 
 from __future__ import annotations
@@ -117,6 +118,12 @@ def _fill_headings(heading: np.ndarray, has: np.ndarray, positions: np.ndarray, 
     return np.where(valid, out, 0.0)
 
 
+def _tensor(array: np.ndarray, dtype: torch.dtype | None = None) -> torch.Tensor:
+    """A numpy array as a tensor (its own memory), optionally cast."""
+    tensor = torch.from_numpy(np.ascontiguousarray(array))
+    return tensor.to(dtype) if dtype is not None else tensor
+
+
 def featurize(scenario: Scenario, history_steps: int, future_steps: int,
               max_boundary_offset_m: float = 5.0, parity: str = DEFAULT_PARITY) -> QCNetSample:
     """One scenario (window or downstream sample) → QCNetSample (module doc)."""
@@ -168,36 +175,32 @@ def featurize(scenario: Scenario, history_steps: int, future_steps: int,
 
     polygons = map_polygons(scenario, max_boundary_offset_m, parity)
 
-    def t(array: np.ndarray, dtype: torch.dtype | None = None) -> torch.Tensor:
-        tensor = torch.from_numpy(np.ascontiguousarray(array))
-        return tensor.to(dtype) if dtype is not None else tensor
-
     return QCNetSample(
         scenario_id=scenario.scenario_id,
         track_id=[scenario.track_id[i] for i in rows],
-        positions=t(positions, torch.float32),
-        headings=t(headings, torch.float32),
-        velocities=t(velocities, torch.float32),
-        valid=t(valid),
-        step_valid=t(step_valid),
-        agent_type=t(codes.agent_codes[scenario.agent_type[rows].astype(np.int64)]),
-        origin=t(origin, torch.float32),
-        heading=t(heading, torch.float32),
-        current_valid=t(current_valid.copy()),
-        y=t(y, torch.float32),
-        y_valid=t(y_valid),
-        pl_position=t(polygons.position),
-        pl_orientation=t(polygons.orientation),
-        pl_type=t(polygons.polygon_type),
-        pl_intersection=t(codes.intersection_codes[polygons.intersection]),
-        pt_position=t(polygons.point_position),
-        pt_orientation=t(polygons.point_orientation),
-        pt_magnitude=t(polygons.point_magnitude),
-        pt_type=t(codes.point_codes[polygons.point_type]),
-        pt_side=t(polygons.point_side),
-        pt_polygon=t(polygons.point_polygon),
-        pl_edge_index=t(polygons.edge_index),
-        pl_edge_type=t(polygons.edge_type),
+        positions=_tensor(positions, torch.float32),
+        headings=_tensor(headings, torch.float32),
+        velocities=_tensor(velocities, torch.float32),
+        valid=_tensor(valid),
+        step_valid=_tensor(step_valid),
+        agent_type=_tensor(codes.agent_codes[scenario.agent_type[rows].astype(np.int64)]),
+        origin=_tensor(origin, torch.float32),
+        heading=_tensor(heading, torch.float32),
+        current_valid=_tensor(current_valid.copy()),
+        y=_tensor(y, torch.float32),
+        y_valid=_tensor(y_valid),
+        pl_position=_tensor(polygons.position),
+        pl_orientation=_tensor(polygons.orientation),
+        pl_type=_tensor(polygons.polygon_type),
+        pl_intersection=_tensor(codes.intersection_codes[polygons.intersection]),
+        pt_position=_tensor(polygons.point_position),
+        pt_orientation=_tensor(polygons.point_orientation),
+        pt_magnitude=_tensor(polygons.point_magnitude),
+        pt_type=_tensor(codes.point_codes[polygons.point_type]),
+        pt_side=_tensor(polygons.point_side),
+        pt_polygon=_tensor(polygons.point_polygon),
+        pl_edge_index=_tensor(polygons.edge_index),
+        pl_edge_type=_tensor(polygons.edge_type),
     )
 
 

@@ -1,8 +1,9 @@
 """QCNet (Zhou et al., CVPR 2023) as a Backbone (../base.py): scene-centric, every agent of a scene in one pass.
 
-Pieces: features.py + polygons.py (Scenario → sample → batch), layers.py and relative.py (attention with relative
-positional encodings, Fourier embeddings), encoder.py (map and agent encoders), decoder.py (the mode-query decoder
-and the SSL decoder), loss.py (the official objective). __init__.py registers the presets and recipes.
+Pieces: features.py + polygons.py + crosswalk.py + vocabulary.py (Scenario → sample → batch), layers.py and
+relative.py (attention with relative positional encodings, Fourier embeddings), encoder.py (map and agent encoders),
+decoder.py (the mode-query decoder and the SSL decoder), loss.py (the official objective), official.py (official
+checkpoints' names). __init__.py registers the presets and recipes.
 
 What each contract method is here:
 - `encode` = the agent encoder's state at the current step [N, D]: what fine-tuning transfers

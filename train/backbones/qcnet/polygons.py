@@ -32,7 +32,6 @@ and lane relations. Nothing here depends on the dataset's name.
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -93,17 +92,75 @@ def _polygon_type(lane_type: int) -> int:
     return POLYGON_VEHICLE
 
 
-def _add_walk(start: np.ndarray, end: np.ndarray, lines: tuple[np.ndarray, np.ndarray, np.ndarray],
-              pose_xy: list, pose_theta: list, pl_type: list, pl_int: list, add_points: Callable) -> None:
-    """One walking direction of a crossing: pose at `start` towards `end`; `lines` = (left, right, centre)."""
-    pose_xy.append(start[:2])
-    pose_theta.append(np.arctan2(end[1] - start[1], end[0] - start[0]))
-    pl_type.append(POLYGON_PEDESTRIAN)
-    pl_int.append(INTERSECTION_NONE)
-    for line, point_type, side in zip(lines, (POINT_CROSSWALK, POINT_CROSSWALK, POINT_CENTERLINE),
-                                      (SIDE_LEFT, SIDE_RIGHT, SIDE_CENTER)):
-        starts, vectors = _segments(line[:, :2])
-        add_points(starts, vectors, point_type, side)
+class _Builder:
+    """Polygons and their points in the order they are added (a point belongs to the latest polygon)."""
+
+    def __init__(self) -> None:
+        self.pose_xy: list[np.ndarray] = []
+        self.pose_theta: list[float] = []
+        self.pl_type: list[int] = []
+        self.pl_int: list[int] = []
+        self.pt_xy: list[np.ndarray] = []
+        self.pt_vec: list[np.ndarray] = []
+        self.pt_type: list[np.ndarray] = []
+        self.pt_side: list[np.ndarray] = []
+        self.pt_poly: list[np.ndarray] = []
+
+    def polygon(self, xy: np.ndarray, theta: float, polygon_type: int, intersection: int) -> int:
+        self.pose_xy.append(xy)
+        self.pose_theta.append(theta)
+        self.pl_type.append(polygon_type)
+        self.pl_int.append(intersection)
+        return len(self.pose_xy) - 1
+
+    def points(self, starts: np.ndarray, vectors: np.ndarray, point_type: int, side: int) -> None:
+        self.pt_xy.append(starts)
+        self.pt_vec.append(vectors)
+        self.pt_type.append(np.broadcast_to(np.asarray(point_type, dtype=np.int64), (len(starts),)))
+        self.pt_side.append(np.full(len(starts), side, dtype=np.int64))
+        self.pt_poly.append(np.full(len(starts), len(self.pose_xy) - 1, dtype=np.int64))
+
+    def walk(self, start: np.ndarray, end: np.ndarray, lines: tuple[np.ndarray, np.ndarray, np.ndarray]) -> None:
+        """One walking direction of a crossing: pose at `start` towards `end`; `lines` = (left, right, centre)."""
+        self.polygon(start[:2], np.arctan2(end[1] - start[1], end[0] - start[0]), POLYGON_PEDESTRIAN,
+                     INTERSECTION_NONE)
+        for line, point_type, side in zip(lines, (POINT_CROSSWALK, POINT_CROSSWALK, POINT_CENTERLINE),
+                                          (SIDE_LEFT, SIDE_RIGHT, SIDE_CENTER)):
+            self.points(*_segments(line[:, :2]), point_type, side)
+
+    def build(self, src: list[int], dst: list[int], rel: list[int]) -> MapPolygons:
+        def cat(parts: list[np.ndarray], shape: tuple[int, ...], dtype: type) -> np.ndarray:
+            return np.concatenate(parts).astype(dtype) if parts else np.zeros(shape, dtype=dtype)
+
+        vec = cat(self.pt_vec, (0, 2), np.float64)
+        return MapPolygons(
+            position=np.asarray(self.pose_xy, dtype=np.float32).reshape(-1, 2),
+            orientation=np.asarray(self.pose_theta, dtype=np.float32),
+            polygon_type=np.asarray(self.pl_type, dtype=np.int64),
+            intersection=np.asarray(self.pl_int, dtype=np.int64),
+            point_position=cat(self.pt_xy, (0, 2), np.float32),
+            point_orientation=np.arctan2(vec[:, 1], vec[:, 0]).astype(np.float32),
+            point_magnitude=np.hypot(vec[:, 0], vec[:, 1]).astype(np.float32),
+            point_type=cat(self.pt_type, (0,), np.int64),
+            point_side=cat(self.pt_side, (0,), np.int64),
+            point_polygon=cat(self.pt_poly, (0,), np.int64),
+            edge_index=np.asarray([src, dst], dtype=np.int64).reshape(2, -1),
+            edge_type=np.asarray(rel, dtype=np.int64),
+        )
+
+
+def _crossings(scenario: Scenario, builder: _Builder) -> None:
+    """Every crossing start → end, then every crossing again end → start (the official order)."""
+    offsets = scenario.polyline_offsets.astype(np.int64)
+    crossings = []
+    for k in np.flatnonzero(scenario.polyline_type == PolylineType.CROSSWALK):
+        sides = split_outline(scenario.map_points[offsets[k]:offsets[k + 1]].astype(np.float64))
+        if sides is not None:
+            crossings.append(crossing(*sides))
+    for walk in crossings:
+        builder.walk(walk.start, walk.end, (walk.left, walk.right, walk.centre))
+    for walk in crossings:
+        builder.walk(walk.end, walk.start, (walk.right[::-1], walk.left[::-1], walk.centre[::-1]))
 
 
 def map_polygons(scenario: Scenario, max_boundary_offset_m: float = 5.0,
@@ -122,29 +179,18 @@ def map_polygons(scenario: Scenario, max_boundary_offset_m: float = 5.0,
             side = SIDE_LEFT if kind == EdgeType.LEFT_BOUNDARY else SIDE_RIGHT
             boundaries.setdefault(int(src), []).append((int(dst), side))
 
-    pose_xy, pose_theta, pl_type, pl_int = [], [], [], []
-    pt_xy, pt_vec, pt_type, pt_side, pt_poly = [], [], [], [], []
+    builder = _Builder()
     lane_polygon: dict[int, int] = {}
-
-    def add_points(starts: np.ndarray, vectors: np.ndarray, point_type: int | np.ndarray, side: int) -> None:
-        pt_xy.append(starts)
-        pt_vec.append(vectors)
-        pt_type.append(np.broadcast_to(np.asarray(point_type, dtype=np.int64), (len(starts),)))
-        pt_side.append(np.full(len(starts), side, dtype=np.int64))
-        pt_poly.append(np.full(len(starts), len(pose_xy) - 1, dtype=np.int64))
-
     for k in np.flatnonzero(kinds == PolylineType.LANE_CENTERLINE):
         centre = lines[k]
         if len(centre) < 2:
             continue
         starts, vectors = _segments(centre)
-        lane_polygon[int(k)] = len(pose_xy)
-        pose_xy.append(centre[0])
-        pose_theta.append(np.arctan2(vectors[0, 1], vectors[0, 0]))
-        pl_type.append(_polygon_type(int(scenario.lane_type[k])))
-        pl_int.append(INTERSECTION_YES if scenario.is_intersection[k] else INTERSECTION_NO)
+        lane_polygon[int(k)] = builder.polygon(centre[0], np.arctan2(vectors[0, 1], vectors[0, 0]),
+                                               _polygon_type(int(scenario.lane_type[k])),
+                                               INTERSECTION_YES if scenario.is_intersection[k] else INTERSECTION_NO)
         if not official_order:
-            add_points(starts, vectors, POINT_CENTERLINE, SIDE_CENTER)
+            builder.points(starts, vectors, POINT_CENTERLINE, SIDE_CENTER)
         linked = boundaries.get(int(k), [])
         for b, side in sorted(linked, key=lambda item: item[1]) if official_order else linked:
             if len(lines[b]) < 2:
@@ -152,21 +198,10 @@ def map_polygons(scenario: Scenario, max_boundary_offset_m: float = 5.0,
             b_starts, b_vectors = _segments(lines[b])
             keep = _near(b_starts, centre, max_boundary_offset_m)
             point_type = POINT_ROAD_EDGE if kinds[b] == PolylineType.ROAD_EDGE else int(scenario.mark_type[b])
-            add_points(b_starts[keep], b_vectors[keep], point_type, side)
+            builder.points(b_starts[keep], b_vectors[keep], point_type, side)
         if official_order:
-            add_points(starts, vectors, POINT_CENTERLINE, SIDE_CENTER)
-
-    crossings = []
-    for k in np.flatnonzero(kinds == PolylineType.CROSSWALK):
-        sides = split_outline(scenario.map_points[offsets[k]:offsets[k + 1]].astype(np.float64))
-        if sides is not None:
-            crossings.append(crossing(*sides))
-    for walk in crossings:  # start → end, then every crossing again end → start
-        _add_walk(walk.start, walk.end, (walk.left, walk.right, walk.centre), pose_xy, pose_theta, pl_type, pl_int,
-                  add_points)
-    for walk in crossings:
-        _add_walk(walk.end, walk.start, (walk.right[::-1], walk.left[::-1], walk.centre[::-1]), pose_xy,
-                  pose_theta, pl_type, pl_int, add_points)
+            builder.points(starts, vectors, POINT_CENTERLINE, SIDE_CENTER)
+    _crossings(scenario, builder)
 
     src, dst, rel = [], [], []
     for (a, b), kind in zip(edges, etypes):
@@ -175,22 +210,4 @@ def map_polygons(scenario: Scenario, max_boundary_offset_m: float = 5.0,
             src.append(lane_polygon[int(b)])
             dst.append(lane_polygon[int(a)])
             rel.append(LANE_RELATIONS.index(kind) + 1)
-
-    def cat(parts: list[np.ndarray], shape: tuple[int, ...], dtype: type) -> np.ndarray:
-        return np.concatenate(parts).astype(dtype) if parts else np.zeros(shape, dtype=dtype)
-
-    vec = cat(pt_vec, (0, 2), np.float64)
-    return MapPolygons(
-        position=np.asarray(pose_xy, dtype=np.float32).reshape(-1, 2),
-        orientation=np.asarray(pose_theta, dtype=np.float32),
-        polygon_type=np.asarray(pl_type, dtype=np.int64),
-        intersection=np.asarray(pl_int, dtype=np.int64),
-        point_position=cat(pt_xy, (0, 2), np.float32),
-        point_orientation=np.arctan2(vec[:, 1], vec[:, 0]).astype(np.float32),
-        point_magnitude=np.hypot(vec[:, 0], vec[:, 1]).astype(np.float32),
-        point_type=cat(pt_type, (0,), np.int64),
-        point_side=cat(pt_side, (0,), np.int64),
-        point_polygon=cat(pt_poly, (0,), np.int64),
-        edge_index=np.asarray([src, dst], dtype=np.int64).reshape(2, -1),
-        edge_type=np.asarray(rel, dtype=np.int64),
-    )
+    return builder.build(src, dst, rel)
