@@ -9,7 +9,8 @@ so a map gives the model whatever it has:
   Points = the start of every segment of its centreline (side CENTER, point type CENTERLINE) and of every boundary
   the schema links to it by a LEFT_BOUNDARY / RIGHT_BOUNDARY edge (side LEFT / RIGHT, point type = the boundary's
   mark type, or ROAD_EDGE for a road edge). A boundary may be a long road line shared by many lanes (WOMD), so only
-  its segments starting within `max_boundary_offset_m` of the lane's centreline are the lane's. Polygon type from
+  its segments starting within `max_boundary_offset_m` of the lane's centreline are the lane's (under both parity
+  modes: an AV2 lane's own boundaries lie within it, so every segment stays, as in the official code). Polygon type from
   the lane type (bike, bus, else vehicle), intersection flag from `is_intersection`.
 - Two polygons per CROSSWALK, one per walking direction, built as the official preprocessing builds them from a
   crossing's two long edges (crosswalk.py): at the midpoint of the edges' starts heading to the midpoint of their
