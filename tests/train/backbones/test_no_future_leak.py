@@ -81,6 +81,7 @@ def backbones() -> list[tuple[str, Any]]:
     out.append(("qcnet32", lambda: build("qcnet32")))
     out.append(("hpnet32 parity=official", lambda: build("hpnet32", parity="official")))
     out.append(("forecast_mae32 parity=official", lambda: build("forecast_mae32", parity="official")))
+    out.append(("qcnet32 parity=official", lambda: build("qcnet32", parity="official")))
     out.append(("tiny", lambda: TinyBackbone(history_steps=20, future_steps=30)))
     return out
 
