@@ -24,6 +24,7 @@ from smartpretrain.convert.argoverse1.lane_grid import LaneGrid
 from smartpretrain.convert.lyft import road_network as rn
 from smartpretrain.convert.lyft.centerline import midline
 from smartpretrain.convert.lyft.geo import deltas_to_world, frame_to_world
+from smartpretrain.convert.lyft.outline import convex_outline
 from smartpretrain.schema import EdgeType, LaneType, MarkType, SignalState, TurnDirection
 
 
@@ -94,10 +95,19 @@ class LyftMap:
     crosswalks: list[np.ndarray]  # closed outlines [n,3]
     junction_keys: np.ndarray  # int64 [J]
     junction_lanes: list[np.ndarray]  # lane indices of each junction
+    junction_outlines: list[np.ndarray]  # closed convex outline of each junction's lane boundaries
     lane_bbox: np.ndarray  # [L,4]
     crosswalk_bbox: np.ndarray  # [C,4]
     grid: LaneGrid = field(repr=False)
     skipped_elements: int = 0  # lanes / crosswalks without usable geometry, left out
+
+    @property
+    def lane_index(self) -> dict[bytes, int]:
+        """Lane id -> its index (built on first use)."""
+        index = self.__dict__.get("_lane_index")
+        if index is None:
+            index = self.__dict__["_lane_index"] = {lane_id: i for i, lane_id in enumerate(self.lane_ids)}
+        return index
 
     @property
     def num_lanes(self) -> int:
@@ -290,5 +300,8 @@ class _LaneRows:
             crosswalk_keys=np.array([k for k, _ in crosswalks], dtype=np.int64),
             crosswalks=[c for _, c in crosswalks],
             junction_keys=np.array([element_key(j) for j in members], dtype=np.int64), junction_lanes=junction_lanes,
+            junction_outlines=[convex_outline(np.concatenate([p for m in lanes.tolist()
+                                                              for p in (self.left[m], self.right[m])]))
+                               if len(lanes) else np.zeros((0, 3)) for lanes in junction_lanes],
             lane_bbox=lane_bbox, crosswalk_bbox=crosswalk_bbox,
             grid=LaneGrid.build(lane_bbox), skipped_elements=skipped, **attr)
