@@ -169,3 +169,35 @@ def test_scored_agents_are_the_challenges(lyft_dir: Path, raw: dict) -> None:
             if tracks == "complete":  # complete tracks, the ego and the scored agents, nothing else
                 complete = scenario.valid[:, :scenario.num_native_steps].all(axis=1)
                 assert (complete | scenario.is_ego | (scenario.category == TrackCategory.SCORED)).all()
+
+
+def test_availability_equals_l5kits_loop_on_every_rule() -> None:
+    """Rows made to break each rule (label, distance, hole, yaw, extent, tiny box): the vectorized mask equals the
+    row-by-row reference above."""
+    from smartpretrain.convert.lyft.agents import availability, label_table
+    from smartpretrain.convert.lyft.write import AGENT_DTYPE, FRAME_DTYPE, LABELS
+
+    rng = np.random.default_rng(4)
+    rows, row_frame = [], []
+    for frame in range(60):
+        for track in range(1, 25):
+            if rng.random() < 0.15:  # holes
+                continue
+            row = np.zeros((), dtype=AGENT_DTYPE)
+            row["track_id"] = track
+            row["centroid"] = (rng.uniform(-30, 30) if rng.random() < 0.9 else 70.0, track * 1.5)
+            row["yaw"] = track * 0.1 + (0.8 if rng.random() < 0.1 else rng.normal(0, 0.05))
+            row["extent"] = (4.5 * (1.2 if rng.random() < 0.08 else 1.0), 1.9 if rng.random() > 0.03 else 0.001, 1.6)
+            row["label_probabilities"][LABELS.index("PERCEPTION_LABEL_CAR" if rng.random() > 0.07 else
+                                                    "PERCEPTION_LABEL_UNKNOWN")] = 1.0
+            rows.append(row)
+            row_frame.append(frame)
+    agents = np.array(rows, dtype=AGENT_DTYPE)
+    frames = np.zeros(60, dtype=FRAME_DTYPE)
+    raw = {"agents": agents, "frames": frames, "labels": LABELS, "row_frame": np.array(row_frame)}
+    agent_labels, _ = label_table(LABELS, len(LABELS), "synthetic")
+    ours = availability(raw["row_frame"], agents["track_id"], agents["centroid"], agents["yaw"], agents["extent"],
+                        reference_is_agent(raw), frames["ego_translation"][:, :2])
+    reference = reference_availability(raw)
+    assert (ours == reference).all()
+    assert 0 < (reference[:, 1] > 0).mean() < 1 and (reference == 0).all(axis=1).any()
