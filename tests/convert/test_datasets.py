@@ -126,7 +126,7 @@ def test_an_unknown_dataset_is_refused_naming_the_known_ones(tmp_path: Path, sp_
     result = sp_convert("sample", "nuscenes", "--out", tmp_path)
     assert result.exit_code == 2
     assert all(name in result.output for name in BUILT_IN), result.output
-    with pytest.raises(PluginError, match="known: argoverse1, argoverse2, waymo"):
+    with pytest.raises(PluginError, match="known: argoverse1, argoverse2, (.+, )?waymo"):
         get_dataset("nuscenes")
     with pytest.raises(ValueError, match="unknown dataset 'nuscenes'"):
         ConvertConfig("nuscenes")

@@ -161,3 +161,17 @@ def test_signals_follow_the_lit_faces(sample: dict[str, Path]) -> None:
                    if f in controls and status[0] > 0]
             assert len(lit) == 1 and scenario.signal_state[step, s] == shown[lit[0]]
     assert (scenario.signal_state[248:] == SignalState.UNKNOWN).all()
+
+
+def test_sample_and_convert_on_the_command_line(tmp_path: Path, sp_convert) -> None:
+    native = tmp_path / "native"
+    result = sp_convert("sample", "lyft", "--out", native, "--scenarios", 1, "--seed", 2, "-q")
+    assert result.exit_code == 0 and result.output.startswith("wrote 1 Lyft scenes"), result.output
+    map_path = native / "semantic_map" / "semantic_map.pb"
+    result = sp_convert("lyft", native, "--map", map_path, "--out", tmp_path / "shards", "-q")  # default horizon
+    assert result.exit_code == 1 and "use --horizon 150 or more" in result.output, result.output
+    result = sp_convert("lyft", native, "--map", map_path, "--horizon", 150, "--out", tmp_path / "shards2", "-q")
+    assert result.exit_code == 0, result.output
+    assert (tmp_path / "shards2" / "lyft" / "train" / "manifest.json").is_file()
+    result = sp_convert("lyft", native, "--map", map_path, "--cut", "sliding", "--out", tmp_path / "x", "-q")
+    assert result.exit_code == 2 and "--cut must be one of benchmark, scene" in result.output, result.output
