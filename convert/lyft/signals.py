@@ -39,11 +39,10 @@ def read_signals(lyft_map: LyftMap, centerline_of: dict[int, int], face_ids: np.
         counts = (hi - lo)[rows]
         row = np.repeat(rows, counts)
         pair = np.repeat(lo[rows] - np.cumsum(counts) + counts, counts) + np.arange(int(counts.sum()))
-        shown = np.array([lyft_map.face_state.get(n, SignalState.UNKNOWN) for n in names[row].tolist()],
-                         dtype=np.int64)
-        strength = np.array([_STRENGTH.get(SignalState(v), 0) for v in shown.tolist()], dtype=np.int64)
-        np.maximum.at(code, (np.asarray(face_step)[row], columns[pair]), np.where(strength > 0, 16 * strength + shown,
-                                                                                  0))
+        distinct, which = np.unique(names[row], return_inverse=True)
+        shown = [lyft_map.face_state.get(name, SignalState.UNKNOWN) for name in distinct.tolist()]
+        face_code = np.array([16 * _STRENGTH[v] + v if v in _STRENGTH else 0 for v in shown], dtype=np.int64)
+        np.maximum.at(code, (np.asarray(face_step)[row], columns[pair]), face_code[which.ravel()])
     state = (code % 16).astype(np.uint8)
     column_of_face = {face for face, _ in pairs}
     stops = [0.5 * (lyft_map.left[lane][-1] + lyft_map.right[lane][-1]) for lane in lanes]
