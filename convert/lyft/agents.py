@@ -4,7 +4,8 @@ Agents (l5kit `filter_agents_by_labels`, threshold 0.5): a row is an agent when 
 labels (car, van, tram, bus, truck, emergency and other vehicle, bicycle, motorcycle, cyclist, motorcyclist,
 pedestrian, animal) sum to more than 0.5; the other rows (PERCEPTION_LABEL_NOT_SET / UNKNOWN / DONTCARE, the
 larger part of a real scene) are no agents in any l5kit dataset and are left out, counted. A track's type: its
-most probable agent label over its kept rows of the scenario (summed), as `LABEL_TYPES` maps it; Lyft labels a
+most probable agent label over its kept rows up to the current step (summed; over its later rows for a track first
+seen after it), as `LABEL_TYPES` maps it; Lyft labels a
 two-wheeler and its rider apart, and a tracked two-wheeler moves with its rider, so both map to the rider's type.
 The labels come from the zarr's `.zattrs`, by name: a label this table does not know skips the scene.
 
@@ -62,10 +63,15 @@ def is_agent(probabilities: np.ndarray, agent_labels: np.ndarray) -> np.ndarray:
 
 
 def track_types(probabilities: np.ndarray, row_track: np.ndarray, num_tracks: int, agent_labels: np.ndarray,
-                types: np.ndarray) -> np.ndarray:
-    """AgentType per track: its most probable agent label, over its rows' summed probabilities."""
+                types: np.ndarray, observed: np.ndarray) -> np.ndarray:
+    """AgentType per track: its most probable agent label over its rows' summed probabilities, counting only its
+    `observed` rows (up to the current step) where it has any, so the type of a track seen in the history does not
+    depend on the future."""
     summed = np.zeros((num_tracks, probabilities.shape[1]))
-    np.add.at(summed, row_track, probabilities.astype(np.float64))
+    np.add.at(summed, row_track[observed], probabilities[observed].astype(np.float64))
+    later = np.zeros_like(summed)
+    np.add.at(later, row_track[~observed], probabilities[~observed].astype(np.float64))
+    summed = np.where(summed.sum(axis=1, keepdims=True) > 0, summed, later)
     summed[:, ~agent_labels] = -1.0
     return types[np.argmax(summed, axis=1)]
 

@@ -137,7 +137,7 @@ def _tracks(rows: SceneRows, where: str, num_steps: int, origin: np.ndarray, cur
     dense["size"][row_track, step] = kept["extent"]
     dense["valid"] = valid
     dense["agent_type"] = lyft_agents.track_types(kept["label_probabilities"], row_track, len(ids), agent_labels,
-                                                  types)
+                                                  types, step <= current)
     return dense, [str(int(i)) for i in ids.tolist()], scored, int((~is_agent).sum())
 
 

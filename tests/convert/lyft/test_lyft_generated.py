@@ -175,3 +175,34 @@ def test_sample_and_convert_on_the_command_line(tmp_path: Path, sp_convert) -> N
     assert (tmp_path / "shards2" / "lyft" / "train" / "manifest.json").is_file()
     result = sp_convert("lyft", native, "--map", map_path, "--cut", "sliding", "--out", tmp_path / "x", "-q")
     assert result.exit_code == 2 and "--cut must be one of benchmark, scene" in result.output, result.output
+
+
+def test_history_does_not_depend_on_the_future(sample: dict[str, Path], tmp_path: Path) -> None:
+    """The scene cut after its current frame (the challenge's test layout) converts to the same history, types,
+    map and signals as the whole scene; only what the future decides (the scored set) may differ."""
+    source = zarr.open_group(str(sample["zarr"]), mode="r")
+    scene = source["scenes"][1]
+    f0 = int(scene["frame_index_interval"][0])
+    frames = source["frames"][f0:f0 + 100]
+    a0, a1 = frames["agent_index_interval"][0, 0], frames["agent_index_interval"][-1, 1]
+    t0, t1 = frames["traffic_light_faces_index_interval"][0, 0], frames["traffic_light_faces_index_interval"][-1, 1]
+    frames["agent_index_interval"] -= a0
+    frames["traffic_light_faces_index_interval"] -= t0
+    scene["frame_index_interval"] = (0, 100)
+    cut = zarr.open_group(str(tmp_path / "cut.zarr"), mode="w")
+    cut.attrs.update(source.attrs.asdict())
+    for name, rows in (("scenes", np.array([scene])), ("frames", frames), ("agents", source["agents"][a0:a1]),
+                       ("traffic_light_faces", source["traffic_light_faces"][t0:t1])):
+        cut.create_dataset(name, data=rows, chunks=source[name].chunks, compressor=source[name].compressor)
+    full, _ = read_scenario(f"{sample['zarr']}#000001", "train", config(sample, cut="scene"))
+    history, _ = read_scenario(f"{tmp_path / 'cut.zarr'}#000000", "test", config(sample, cut="scene"))
+    assert history.num_native_steps == 100 and history.current_step == full.current_step == 99
+    rows = [full.track_id.index(t) for t in history.track_id]
+    assert sorted(history.track_id) == sorted(t for i, t in enumerate(full.track_id) if full.valid[i, :100].any())
+    for name in ("position", "heading", "velocity", "size", "valid", "heading_valid", "velocity_valid"):
+        np.testing.assert_array_equal(getattr(history, name)[:, :100], getattr(full, name)[rows, :100], name)
+    np.testing.assert_array_equal(history.agent_type, full.agent_type[rows])
+    np.testing.assert_array_equal(history.origin, full.origin)
+    for name in ("map_points", "polyline_type", "polyline_source_id", "edge_index", "edge_type", "signal_lane"):
+        np.testing.assert_array_equal(getattr(history, name), getattr(full, name), name)
+    np.testing.assert_array_equal(history.signal_state[:100], full.signal_state[:100])

@@ -118,8 +118,10 @@ def test_agent_types_follow_the_threshold(lyft_dir: Path, raw: dict) -> None:
     kept_tracks = set(agents["track_id"][is_agent].tolist())
     assert set(scenario.track_id) - {"ego"} == {str(t) for t in kept_tracks}
     assert len(kept_tracks) < len(set(agents["track_id"].tolist()))  # the threshold drops most real detections
-    for track in kept_tracks:
+    for track in kept_tracks:  # the type from the rows up to the current frame, where the track has any
         rows = is_agent & (agents["track_id"] == track)
+        if (rows & (raw["row_frame"] <= 99)).any():
+            rows &= raw["row_frame"] <= 99
         label = raw["labels"][int(np.argmax(agents["label_probabilities"][rows].sum(axis=0)))]
         assert scenario.agent_type[scenario.track_id.index(str(track))] == expected_types[label], track
 
@@ -201,3 +203,19 @@ def test_availability_equals_l5kits_loop_on_every_rule() -> None:
     reference = reference_availability(raw)
     assert (ours == reference).all()
     assert 0 < (reference[:, 1] > 0).mean() < 1 and (reference == 0).all(axis=1).any()
+
+
+def test_a_tracks_type_comes_from_its_history() -> None:
+    from smartpretrain.convert.lyft.agents import label_table, track_types
+    from smartpretrain.convert.lyft.write import LABELS
+
+    agent_labels, types = label_table(LABELS, len(LABELS), "synthetic")
+    probabilities = np.zeros((6, len(LABELS)), dtype=np.float32)
+    car, pedestrian = LABELS.index("PERCEPTION_LABEL_CAR"), LABELS.index("PERCEPTION_LABEL_PEDESTRIAN")
+    probabilities[[0], car] = 1.0  # track 0: a car in the history ...
+    probabilities[[1, 2, 3], pedestrian] = 1.0  # ... labelled pedestrian three times after the current step
+    probabilities[[4, 5], pedestrian] = 1.0  # track 1: seen after the current step only
+    row_track = np.array([0, 0, 0, 0, 1, 1])
+    observed = np.array([True, False, False, False, False, False])
+    assert track_types(probabilities, row_track, 2, agent_labels, types, observed).tolist() == [
+        AgentType.VEHICLE, AgentType.PEDESTRIAN]
