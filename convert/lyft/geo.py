@@ -41,7 +41,7 @@ def read_world_to_ecef(path: Path) -> np.ndarray:
     return matrix
 
 
-def _enu_axes(lat: float, lng: float) -> np.ndarray:
+def enu_axes(lat: float, lng: float) -> np.ndarray:
     """Columns east, north, up of the local tangent frame at geodetic (lat, lng) radians, in ECEF."""
     sl, cl, so, co = math.sin(lat), math.cos(lat), math.sin(lng), math.cos(lng)
     return np.array([[-so, -sl * co, cl * co],
@@ -61,7 +61,7 @@ def frame_to_world(lat_e7: int, lng_e7: int, bearing_degrees: float, altitude_cm
                    ) -> np.ndarray:
     """The 4x4 affine map from a GeoFrame's local metres to world metres."""
     lat, lng = math.radians(lat_e7 / E7), math.radians(lng_e7 / E7)
-    axes = _enu_axes(lat, lng)
+    axes = enu_axes(lat, lng)
     b = math.radians(bearing_degrees)
     # local x = cos(b) east - sin(b) north, local y = sin(b) east + cos(b) north, z = up (road_network.proto)
     local_axes = axes @ np.array([[math.cos(b), math.sin(b), 0.0], [-math.sin(b), math.cos(b), 0.0],

@@ -28,8 +28,7 @@ import zlib
 from pathlib import Path
 
 import numpy as np
-from smartpretrain.convert.lyft import road_network as rn
-from smartpretrain.convert.lyft.geo import E7, _enu_axes, geodetic_to_ecef
+from smartpretrain.convert.lyft.geo import enu_axes, geodetic_to_ecef
 from smartpretrain.convert.lyft.write_map import MapWriter
 from smartpretrain.convert.sample import Scene, SceneAgent, scenario_seed, simulate_scene
 from smartpretrain.schema.progress import progress_bar
@@ -66,7 +65,7 @@ def world_to_ecef_matrix(lat_deg: float = 37.4293, lng_deg: float = -122.1544, h
                          yaw_deg: float = 32.0) -> np.ndarray:
     """A world frame like the release's: metres, z up, its x axis `yaw_deg` from east, at a point in Palo Alto."""
     lat, lng = math.radians(lat_deg), math.radians(lng_deg)
-    axes = _enu_axes(lat, lng)
+    axes = enu_axes(lat, lng)
     c, s = math.cos(math.radians(yaw_deg)), math.sin(math.radians(yaw_deg))
     matrix = np.eye(4)
     matrix[:3, :3] = axes @ np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
@@ -233,4 +232,4 @@ def write_sample_set(out: Path, num_scenarios: int, seed: int, split: str, progr
     return f"wrote {num_scenarios} Lyft scenes to {zarr_path} and their map to {map_path}"
 
 
-__all__ = ["AGENT_DTYPE", "E7", "FRAME_DTYPE", "LABELS", "rn", "write_sample", "write_sample_set"]
+__all__ = ["AGENT_DTYPE", "FRAME_DTYPE", "LABELS", "write_sample", "write_sample_set", "world_to_ecef_matrix"]
