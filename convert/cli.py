@@ -66,7 +66,7 @@ def _convert(plugin: DatasetPlugin, src: Path, out: Path, split: str | None, con
                    f"rename it", err=True)
         raise typer.Exit(2)
     try:
-        splits = plugin.discover(src, split)
+        splits = plugin.find_items(src, split, config)
     except (FileNotFoundError, ValueError, OSError) as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2) from exc

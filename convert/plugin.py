@@ -28,9 +28,10 @@ if TYPE_CHECKING:
     from smartpretrain.convert.tracks import TrackStats
     from smartpretrain.schema import Scenario
 
-# (SRC, --split or None) -> split name -> the split's items (paths, or strings naming one scenario inside a file);
-# raises FileNotFoundError / ValueError with a message for the user when SRC holds nothing of the dataset.
-Discover = Callable[[Path, str | None], dict[str, list[str | Path]]]
+# (SRC, --split or None, **the plug-in's discover_options) -> split name -> the split's items (paths, or strings
+# naming one scenario inside a file); raises FileNotFoundError / ValueError with a message for the user when SRC
+# holds nothing of the dataset.
+Discover = Callable[..., dict[str, list[str | Path]]]
 # (one item, split name, config) -> the scenario and its track retention; raises SkipScenario for bad input.
 Reader = Callable[[str, str, "ConvertConfig"], "tuple[Scenario, TrackStats]"]
 # (output root, scenarios, seed, split, progress) -> what was written, in words.
@@ -141,6 +142,9 @@ class DatasetPlugin:
     read: Reader
     inputs: Callable[[str], list[InputRef]]  # the source bytes one item reads: a shard is stale when any changed
     options: tuple[DatasetOption, ...] = ()
+    # Options of its own that `discover` needs, passed to it as keywords (INTERACTION: how its recordings are cut
+    # into cases decides which items there are).
+    discover_options: tuple[str, ...] = ()
     # Files every item may read (AV1: the city maps), checked once per shard.
     shared_inputs: Callable[[ConvertConfig], list[InputRef]] = no_shared_inputs
     # Work done once in the parent before workers start (AV1: parse the city maps, inherited through fork).
@@ -166,10 +170,17 @@ class DatasetPlugin:
             raise ValueError(f"dataset {self.name}: write_sample and sample_splits come together")
         if self.src_kind not in ("dir", "path"):
             raise ValueError(f"dataset {self.name}: src_kind must be 'dir' or 'path'")
+        if set(self.discover_options) - set(names):
+            raise ValueError(f"dataset {self.name}: discover_options names no option of it: "
+                             f"{', '.join(sorted(set(self.discover_options) - set(names)))}")
 
     @property
     def converter(self) -> str:
         return self.converter_name or f"smartpretrain.convert.{self.name}"
+
+    def find_items(self, src: Path, split: str | None, config: ConvertConfig) -> dict[str, list[str | Path]]:
+        """`discover(src, split)`, given the options it declares (`discover_options`) from `config`."""
+        return self.discover(src, split, **{name: config.option(name) for name in self.discover_options})
 
     def option(self, name: str) -> DatasetOption:
         for option in self.options:
