@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 from smartpretrain.convert.inputs import InputRef
-from smartpretrain.convert.interaction.slicing import case_starts
+from smartpretrain.convert.interaction.slicing import case_starts, check_slicing
 
 MAPS = "maps"
 RECORDINGS = "recorded_trackfiles"
@@ -173,6 +173,7 @@ def discover(src: Path | str, split: str | None = None, *, history_steps: int = 
              stride_steps: int = 20) -> dict[str, list[str]]:
     """Split name -> items: `recorded` for the continuous recordings, the folder names for the benchmark's case
     files (a root may hold both). `split` renames a single split, or picks one of several."""
+    check_slicing(history_steps, future_steps, stride_steps)
     src = Path(src)
     if not src.is_dir():
         raise FileNotFoundError(f"{src} is not a folder")

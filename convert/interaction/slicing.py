@@ -16,6 +16,14 @@ DEFAULT_FUTURE_STEPS = 30
 DEFAULT_STRIDE_STEPS = 20
 
 
+def check_slicing(history_steps: int, future_steps: int, stride_steps: int) -> None:
+    """Refuse options that cut no case (ValueError naming the flag)."""
+    for flag, value, least in (("--history-steps", history_steps, 1), ("--future-steps", future_steps, 0),
+                               ("--stride-steps", stride_steps, 1)):
+        if value < least:
+            raise ValueError(f"{flag} must be at least {least}, got {value}")
+
+
 def case_starts(first_frame: int, last_frame: int, length: int, stride: int) -> list[int]:
     """First frames of the cases of a recording spanning frames first..last (inclusive)."""
     if length < 1 or stride < 1:
