@@ -19,6 +19,7 @@ import numpy as np
 from lanelet2.core import AttributeMap, Lanelet, LaneletMap, LineString3d, Point3d
 from smartpretrain.convert.interaction.lanelet_map import projector
 from smartpretrain.convert.sample import SceneLane
+from smartpretrain.convert.sample.painted_lines import kerb_pieces
 from smartpretrain.convert.sample.road_network import RoadNetwork
 
 FIRST_ID = 1000  # the real maps number their nodes from 1000
@@ -93,32 +94,6 @@ def _snapped_bounds(lanes: list[SceneLane], offset: np.ndarray) -> list[tuple[np
                     else:
                         theirs[0] = mine[-1]
     return [(bounds[lane.lane_id][0], bounds[lane.lane_id][1]) for lane in lanes]
-
-
-def _crosses(a: np.ndarray, b: np.ndarray, segments: np.ndarray) -> bool:
-    """Whether segment a-b crosses any of `segments` [S, 2, 2]."""
-    def side(p, q, r):
-        return (q[..., 0] - p[..., 0]) * (r[..., 1] - p[..., 1]) - (q[..., 1] - p[..., 1]) * (r[..., 0] - p[..., 0])
-    c, d = segments[:, 0], segments[:, 1]
-    return bool(((side(a, b, c) * side(a, b, d) < 0) & (side(c, d, a) * side(c, d, b) < 0)).any())
-
-
-def kerb_pieces(outline: np.ndarray, lanes: list[SceneLane]) -> list[np.ndarray]:
-    """The closed outline [n, 2] cut at every edge that crosses a lane centreline (the road's ends)."""
-    segments = np.concatenate([np.stack([lane.centerline[:-1, :2], lane.centerline[1:, :2]], axis=1)
-                               for lane in lanes])
-    closed = np.concatenate([outline, outline[:1]])
-    pieces, current = [], [closed[0]]
-    for a, b in zip(closed[:-1], closed[1:]):
-        if _crosses(a, b, segments):
-            pieces.append(np.array(current))
-            current = [b]
-        else:
-            current.append(b)
-    pieces.append(np.array(current))
-    if len(pieces) > 1 and np.allclose(pieces[-1][-1], pieces[0][0]):  # the cut wrapped around the start
-        pieces[0] = np.concatenate([pieces.pop()[:-1], pieces[0]])
-    return [p for p in pieces if len(p) >= 2]
 
 
 def build_map(net: RoadNetwork, offset: np.ndarray) -> LaneletMap:

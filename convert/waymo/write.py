@@ -10,9 +10,11 @@ record that may not be redistributed. The protos are built with the official `sc
 - tracks: ids are ints, the AV is the sdc; tracks_to_predict = the focal agent and up to three more complete
   vehicles, each with a difficulty level; objects_of_interest = up to two complete tracks (by id);
 - map: lanes (SURFACE_STREET or BIKE_LANE, 25 mph on street lanes) with entry/exit lanes, neighbours and left/
-  right boundaries that reference road-line features made from the lane boundaries (AV2 mark types mapped to WOMD
-  road-line types; boundaries without paint get none), road edges from the drivable-area outlines (closed),
-  crosswalk polygons from the crossing edges, one or two stop signs at lane ends, a speed bump and a driveway;
+  right boundaries that reference road-line features: each painted line drawn once along the whole road, shared by
+  the lanes beside it and continued across their segments' joints (sample/painted_lines.py; AV2 mark types mapped
+  to WOMD road-line types; boundaries without paint get none), road edges along the kerbs (the drivable-area
+  outlines, cut where they cross the road at the map's ends), both at WOMD's ~0.5 m point spacing, crosswalk
+  polygons from the crossing edges, one or two stop signs at lane ends, a speed bump and a driveway;
 - dynamic_map_states: a two-phase light cycle (GO, CAUTION, STOP) on the traffic-controlled lanes, phase by lane
   direction, stop point at the lane's start. The simulator does not expose its own light states, so this cycle is
   independent of the agents' motion.
@@ -27,6 +29,8 @@ from pathlib import Path
 
 import numpy as np
 from smartpretrain.convert.sample import Scene, SceneLane, scenario_seed, simulate_scene
+from smartpretrain.convert.sample.curves import densify
+from smartpretrain.convert.sample.painted_lines import kerb_pieces, painted_lines
 from smartpretrain.convert.waymo.tfrecord import read_varint, write_records
 from smartpretrain.schema.progress import progress_bar
 from waymo_open_dataset.protos import map_pb2, scenario_pb2
@@ -35,6 +39,7 @@ __all__ = ["NUM_STEPS", "CURRENT_STEP", "reverse_field_order", "scene_to_proto",
 
 NUM_STEPS = 91
 CURRENT_STEP = 10
+LINE_SPACING_M = 0.5  # WOMD's point spacing (the real record's road lines and edges: a median of 0.49 m)
 TEST_SPLITS = ("testing", "test")
 
 _OBJECT_TYPES = {
@@ -71,11 +76,12 @@ def _add_map(proto: scenario_pb2.Scenario, scene: Scene, rng: np.random.Generato
     o = np.asarray(scene.origin, dtype=np.float64)
     next_id = _add_lanes(proto, scene, o, max([lane.lane_id for lane in scene.lanes] + [0]) + 1)
     for area in scene.areas:
-        feature = proto.map_features.add()
-        feature.id = next_id
-        next_id += 1
-        feature.road_edge.type = map_pb2.RoadEdge.TYPE_ROAD_EDGE_BOUNDARY
-        _set_points(feature.road_edge.polyline, np.concatenate([area.outline, area.outline[:1]]) + o)
+        for kerb in kerb_pieces(area.outline, scene.lanes):
+            feature = proto.map_features.add()
+            feature.id = next_id
+            next_id += 1
+            feature.road_edge.type = map_pb2.RoadEdge.TYPE_ROAD_EDGE_BOUNDARY
+            _set_points(feature.road_edge.polyline, densify(kerb, LINE_SPACING_M) + o)
     for crossing in scene.crosswalks:
         feature = proto.map_features.add()
         feature.id = next_id
@@ -105,8 +111,9 @@ def _add_map(proto: scenario_pb2.Scenario, scene: Scene, rng: np.random.Generato
 
 
 def _add_lanes(proto: scenario_pb2.Scenario, scene: Scene, o: np.ndarray, next_id: int) -> int:
-    """Every lane as a LaneCenter, then its marked boundaries as road lines (ids from `next_id`); the next id."""
-    boundary_features: list[tuple[int, int, np.ndarray]] = []  # (id, road-line type, world points)
+    """Every lane as a LaneCenter, then the painted lines as road lines (ids from `next_id`); the next id."""
+    lines, line_of = painted_lines(scene.lanes)
+    line_ids = [next_id + k for k in range(len(lines))]
     for lane in scene.lanes:
         feature = proto.map_features.add()
         feature.id = int(lane.lane_id)
@@ -127,23 +134,20 @@ def _add_lanes(proto: scenario_pb2.Scenario, scene: Scene, o: np.ndarray, next_i
                 entry.feature_id = int(neighbor)
                 entry.self_start_index, entry.self_end_index = 0, n - 1
                 entry.neighbor_start_index, entry.neighbor_end_index = 0, n - 1
-        for mark, points, repeated in ((lane.left_mark, lane.left_boundary, womd.left_boundaries),
-                                       (lane.right_mark, lane.right_boundary, womd.right_boundaries)):
+        for side, mark, repeated in (("left", lane.left_mark, womd.left_boundaries),
+                                     ("right", lane.right_mark, womd.right_boundaries)):
             if mark == "NONE":
                 continue
-            line_type = _ROAD_LINE_TYPES.get(mark, 0)
             segment = repeated.add()
             segment.lane_start_index, segment.lane_end_index = 0, n - 1
-            segment.boundary_feature_id = next_id
-            segment.boundary_type = line_type
-            boundary_features.append((next_id, line_type, points + o))
-            next_id += 1
-    for feature_id, line_type, points in boundary_features:
+            segment.boundary_feature_id = line_ids[line_of[(lane.lane_id, side)]]
+            segment.boundary_type = _ROAD_LINE_TYPES.get(mark, 0)
+    for feature_id, (points, mark) in zip(line_ids, lines):
         feature = proto.map_features.add()
         feature.id = feature_id
-        feature.road_line.type = line_type
-        _set_points(feature.road_line.polyline, points)
-    return next_id
+        feature.road_line.type = _ROAD_LINE_TYPES.get(mark, 0)
+        _set_points(feature.road_line.polyline, densify(points, LINE_SPACING_M) + o)
+    return next_id + len(lines)
 
 
 def _patch(kind: str, lane: SceneLane) -> np.ndarray:
