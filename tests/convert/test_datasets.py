@@ -14,7 +14,8 @@ from smartpretrain.convert.datasets import DATASETS, ENTRY_POINT_GROUP, PluginEr
 from smartpretrain.convert.plugin import DatasetOption, DatasetPlugin, LazyFunction
 from typer.main import get_command
 
-BUILT_IN = ("argoverse1", "argoverse2", "waymo")
+BUILT_IN = ("argoverse1", "argoverse2", "interaction", "waymo")
+LEGACY_RECIPES = ("argoverse1", "argoverse2", "waymo")  # the datasets that were built in before the plug-ins
 
 
 def test_the_built_ins_are_listed_as_entry_points_and_found_in_their_folders() -> None:
@@ -51,8 +52,10 @@ def test_the_recipe_of_the_built_ins_keeps_its_layout() -> None:
     over them decides whether an existing folder resumes (config.py, LEGACY_RECIPE)."""
     keys = ["dataset", "map_spacing_m", "map_tolerance_m", "horizon", "track_filter", "shard_size", "codec",
             "map_radius_m", "map_fingerprint", "converter_version", "schema_version"]
-    for dataset in BUILT_IN:
+    for dataset in LEGACY_RECIPES:
         assert list(ConvertConfig(dataset).as_dict()) == keys
+    assert list(ConvertConfig("interaction").as_dict()) == [*keys[:7], "history_steps", "future_steps",
+                                                          "stride_steps", *keys[9:]]
     assert ConvertConfig("argoverse2").as_dict()["map_radius_m"] is None
     assert ConvertConfig("waymo").as_dict()["map_fingerprint"] == ""
     # The hash of today's AV2 default recipe, written out: a change here would refuse every existing AV2 folder.
@@ -126,7 +129,7 @@ def test_an_unknown_dataset_is_refused_naming_the_known_ones(tmp_path: Path, sp_
     result = sp_convert("sample", "nuscenes", "--out", tmp_path)
     assert result.exit_code == 2
     assert all(name in result.output for name in BUILT_IN), result.output
-    with pytest.raises(PluginError, match="known: argoverse1, argoverse2, waymo"):
+    with pytest.raises(PluginError, match="known: argoverse1, argoverse2, interaction, waymo"):
         get_dataset("nuscenes")
     with pytest.raises(ValueError, match="unknown dataset 'nuscenes'"):
         ConvertConfig("nuscenes")

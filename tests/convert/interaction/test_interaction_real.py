@@ -65,7 +65,8 @@ def test_the_recording_converts_validates_and_streams(converted: Path, scenarios
     assert len(starts) == 59
     assert manifest["counts"] == {"found": 59, "written": 59, "skipped": 0}
     assert [s.source_attributes["first_frame"] for s in scenarios] == [str(s) for s in starts]
-    assert manifest["card"]["source"]["name"] == "INTERACTION Dataset" and "Zhan" in manifest["card"]["source"]["citation"]
+    source = manifest["card"]["source"]
+    assert source["name"] == "INTERACTION Dataset" and "Zhan" in source["citation"]
     result = sp_shards("validate", converted)
     assert result.exit_code == 0 and "0 failure(s)" in result.output, result.output
 

@@ -4,8 +4,8 @@ step deleted gives the same sample as the full scenario, except the fields the b
 "Deleted" is what a test split looks like: agents observed only after the current step are gone, later steps
 are unobserved and zero, the scenario ends at the current step. The test runs for every registered backbone
 (a new one is covered the day it registers) and for each option that changes what a model reads, on generated
-AV2/AV1/WOMD scenes and on the real samples when they are present. Comparing the featurized samples covers the
-agent set, its order, each agent's frame and every input tensor at once.
+AV2/AV1/WOMD/INTERACTION scenes and on the real samples when they are present. Comparing the featurized samples
+covers the agent set, its order, each agent's frame and every input tensor at once.
 """
 
 from __future__ import annotations
@@ -24,6 +24,9 @@ from smartpretrain.convert.argoverse1.write import write_sample as write_av1
 from smartpretrain.convert.argoverse2.read import read_scenario as read_av2
 from smartpretrain.convert.argoverse2.write import write_sample as write_av2
 from smartpretrain.convert.config import ConvertConfig
+from smartpretrain.convert.interaction.layout import discover as discover_interaction
+from smartpretrain.convert.interaction.read import read_scenario as read_interaction
+from smartpretrain.convert.interaction.write import write_recordings as write_interaction
 from smartpretrain.convert.waymo.discover import discover as discover_womd
 from smartpretrain.convert.waymo.read import read_scenario as read_womd
 from smartpretrain.convert.waymo.write import write_sample as write_womd
@@ -95,6 +98,10 @@ def scenarios(tmp_path_factory: pytest.TempPathFactory) -> list[Scenario]:
     write_womd(root / "womd" / "training", 2, 5, progress=False)
     out += [read_womd(item, "training", ConvertConfig("waymo", track_filter="all"))[0]
             for item in discover_womd(root / "womd" / "training")["training"]]
+    write_interaction(root / "interaction", 2, 5, progress=False)
+    interaction = ConvertConfig("interaction", track_filter="all")
+    out += [read_interaction(item, "recorded", interaction)[0]
+            for item in discover_interaction(root / "interaction")["recorded"]]
     real = Path(__file__).resolve().parents[3] / ".." / "shared" / "data" / "real"
     for folder in sorted((real / "argoverse2" / "train").glob("*")) if real.is_dir() else []:
         out.append(read_av2(folder, "train", ConvertConfig("argoverse2", track_filter="all"))[0])
@@ -102,7 +109,10 @@ def scenarios(tmp_path_factory: pytest.TempPathFactory) -> list[Scenario]:
     if record.is_file():
         out += [read_womd(item, "training", ConvertConfig("waymo", track_filter="all"))[0]
                 for item in discover_womd(record)["training"]]
-    assert {s.dataset for s in out} == {"argoverse1", "argoverse2", "waymo"}
+    if (real / "interaction" / "maps").is_dir():
+        out += [read_interaction(item, "recorded", interaction)[0]
+                for item in discover_interaction(real / "interaction")["recorded"][20:22]]
+    assert {s.dataset for s in out} == {"argoverse1", "argoverse2", "interaction", "waymo"}
     return out
 
 
