@@ -53,9 +53,10 @@ def case_roles(split: str, is_vehicle: np.ndarray, complete: np.ndarray, to_pred
 
 
 def origin_track(valid_now: np.ndarray, roles: Roles, where: str) -> int:
-    """The track the case is centred on at its current step: the focal agent, else the interesting agent, else
-    the first scored track, else the first track observed then (row order)."""
-    for candidates in (roles.is_focal, roles.is_interest, roles.category == TrackCategory.SCORED, valid_now):
+    """The track the case is centred on at its current step: the focal agent, else the interesting agent (both
+    named by the source), else the first track observed then (row order). Never the scored set's, which is
+    defined by the future: the origin must not tell a model which agent stays in the scene."""
+    for candidates in (roles.is_focal, roles.is_interest, valid_now):
         chosen = np.flatnonzero(candidates & valid_now)
         if len(chosen):
             return int(chosen[0])

@@ -7,6 +7,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+import shutil
 from collections import defaultdict
 from pathlib import Path
 
@@ -192,3 +193,46 @@ def test_recordings_give_as_many_cases_as_asked(native: Path) -> None:
     scenario, _ = read_scenario(items[0], "recorded", ConvertConfig("interaction", track_filter="all"))
     validate(scenario)
     assert scenario.num_native_steps == 40 and scenario.city == scenario.map_id == scene_name(3, 0)
+
+
+def test_a_case_cut_after_its_current_step_converts_to_the_same_history(native: Path, tmp_path: Path) -> None:
+    """The test files' layout (history only) gives every case the same history, origin and map as the full case:
+    the derived pedestrian headings and the origin read nothing after the current step."""
+    from test_history_is_causal import HISTORY_ARRAYS, MAP_ARRAYS
+
+    full_root, cut_root = tmp_path / "full", tmp_path / "cut"
+    for root in (full_root, cut_root):
+        shutil.copytree(native / "maps", root / "maps")
+        (root / "val").mkdir()
+    for path in sorted((native / "train").glob("*_train.csv")):
+        lines = path.read_text().splitlines()
+        header = lines[0].split(",")
+        case, track, frame = (header.index(c) for c in ("case_id", "track_id", "frame_id"))
+        rows = [line.split(",") for line in lines[1:]]
+        first_of_case = {}
+        for row in rows:
+            first_of_case.setdefault(row[case], row[track])
+        # The first track of every case leaves after frame 20: observed at the current step, not scored.
+        rows = [r for r in rows if not (r[track] == first_of_case[r[case]] and int(r[frame]) > 20)]
+        name = path.name.replace("_train", "_val")
+        (full_root / "val" / name).write_text("\n".join([lines[0], *map(",".join, rows)]) + "\n")
+        kept = [",".join(r) for r in rows if int(r[frame]) <= 10]
+        (cut_root / "val" / name).write_text("\n".join([lines[0], *kept]) + "\n")
+    config = ConvertConfig("interaction", track_filter="all")
+    full_items, cut_items = discover(full_root / "val")["val"], discover(cut_root / "val")["val"]
+    assert len(full_items) == len(cut_items) == 6
+    pedestrians = 0
+    for full_item, cut_item in zip(full_items, cut_items):
+        full, _ = read_scenario(full_item, "val", config)
+        cut, _ = read_scenario(cut_item, "val", config)
+        assert (cut.num_native_steps, cut.current_step) == (10, full.current_step)
+        np.testing.assert_array_equal(cut.origin, full.origin)
+        observed = np.flatnonzero(full.valid[:, :10].any(axis=1))
+        assert cut.track_id == [full.track_id[i] for i in observed]
+        for name in HISTORY_ARRAYS:
+            np.testing.assert_array_equal(getattr(cut, name)[:, :10], getattr(full, name)[observed, :10],
+                                          err_msg=f"{cut.scenario_id}: {name}")
+        for name in MAP_ARRAYS:
+            np.testing.assert_array_equal(getattr(cut, name), getattr(full, name))
+        pedestrians += sum(t.startswith("P") for t in cut.track_id)
+    assert pedestrians > 0  # derived headings were compared
