@@ -57,6 +57,14 @@ def test_every_painted_boundary_refers_to_a_line_that_runs_along_it(records: lis
         assert referenced == lines  # no line without a lane, no lane pointing to nothing
         boundaries = sum(len(f.lane.left_boundaries) + len(f.lane.right_boundaries) for f in lanes)
         assert len(lines) < boundaries / 2  # shared between lanes and continued across segments
+        shared = 0
+        for lane in lanes:  # the line between two lanes of one direction is one feature, referred to by both
+            for neighbour in lane.lane.right_neighbors:
+                theirs = features[neighbour.feature_id].lane.left_boundaries
+                if lane.lane.right_boundaries and theirs:
+                    assert lane.lane.right_boundaries[0].boundary_feature_id == theirs[0].boundary_feature_id
+                    shared += 1
+        assert shared > 0
         for lane in lanes:
             centre = np.array([(p.x, p.y) for p in lane.lane.polyline])
             for boundary in (*lane.lane.left_boundaries, *lane.lane.right_boundaries):
