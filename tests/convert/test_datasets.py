@@ -90,12 +90,33 @@ def test_av1_options_are_checked_defaulted_and_derived(tmp_path: Path) -> None:
     dict(name="Bad Name"), dict(name="sample"),
     dict(options=(DatasetOption("x", float, "a"), DatasetOption("x", float, "b"))),
     dict(sample_splits=None, write_sample=lambda *a: ""),
+    dict(discover_options=("stride",)),  # names no option of the plug-in
 ])
 def test_a_malformed_plugin_is_refused_when_declared(bad: dict) -> None:
     fields = dict(name="ok", summary="s", src_help="h", source=get_dataset("argoverse2").source,
                   discover=lambda src, split: {}, read=lambda *a: None, inputs=lambda item: [])
     with pytest.raises(ValueError):
         DatasetPlugin(**{**fields, **bad})
+
+
+def test_discovery_gets_the_options_the_plugin_declares_for_it() -> None:
+    """A plug-in whose items depend on its options (INTERACTION: how recordings are cut into cases) names them in
+    `discover_options`; `find_items` passes their values from the config, and nothing to a plug-in that names none."""
+    from types import SimpleNamespace
+
+    seen: list[tuple] = []
+
+    def discover(src, split, **options):
+        seen.append((src, split, options))
+        return {"train": []}
+
+    fields = dict(summary="s", src_help="h", source=get_dataset("argoverse2").source, discover=discover,
+                  read=lambda *a: None, inputs=lambda item: [],
+                  options=(DatasetOption("stride", int, "frames", default=20), DatasetOption("other", int, "o")))
+    config = SimpleNamespace(option={"stride": 7, "other": 1}.__getitem__)
+    DatasetPlugin(name="strided", discover_options=("stride",), **fields).find_items(Path("x"), "val", config)
+    DatasetPlugin(name="plain", **fields).find_items(Path("y"), None, config)
+    assert seen == [(Path("x"), "val", {"stride": 7}), (Path("y"), None, {})]
 
 
 def test_every_registered_dataset_is_a_command_with_its_own_options() -> None:
