@@ -158,7 +158,8 @@ def _integers(path: Path, table: pa.Table, name: str) -> np.ndarray:
     bad = ~np.isfinite(values) | (values != np.round(values))
     if bad.any():
         row, where = _Lines([path], [len(values)]).of(bad)
-        raise SkipScenario("bad csv value", f"{where}, column {name}: {values[row]!r}")
+        what = "an empty cell" if np.isnan(values[row]) else repr(float(values[row]))
+        raise SkipScenario("bad csv value", f"{where}, column {name}: {what}")
     return values.astype(np.int64)
 
 

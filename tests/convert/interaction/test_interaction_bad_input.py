@@ -137,9 +137,10 @@ def test_an_unscannable_case_file_is_one_named_skip(native: Path, tmp_path: Path
     (path,) = list((native / "train").glob("*.csv"))[:1] or [None]
     edit(path, lambda t: t.replace("\n1.0,", "\n1.5,", 1))
     manifest, skipped = convert(native, tmp_path / "out", sp_convert, split="train")
-    reasons = [s["reason"] for s in skipped]
-    assert reasons == ["bad csv value"] or reasons == ["unreadable csv"], skipped
-    assert path.name in skipped[0]["file"] and manifest["counts"]["skipped"] == 1
+    assert [s["reason"] for s in skipped] == ["bad csv value"], skipped
+    assert path.name in skipped[0]["file"] and skipped[0]["file"].endswith("_unreadable")
+    assert f"{path}: line 2, column case_id: 1.5" in skipped[0]["detail"]
+    assert manifest["counts"] == {"found": 1, "written": 0, "skipped": 1}  # the file's 4 cases: one named skip
 
 
 def test_a_folder_without_interaction_data_is_one_error_line(tmp_path: Path, sp_convert) -> None:
