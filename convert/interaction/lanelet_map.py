@@ -20,15 +20,17 @@ from __future__ import annotations
 
 import math
 import re
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import lanelet2
 import numpy as np
 from lanelet2.io import Origin
 from lanelet2.projection import UtmProjector
+from smartpretrain.convert.bounds import check_map_points
 from smartpretrain.convert.config import ConvertConfig
 from smartpretrain.convert.errors import SkipScenario
+from smartpretrain.convert.geometry import resample_polylines
 from smartpretrain.convert.interaction.tags import CROSSWALK_SUBTYPE, UnknownTag, lane_type, line_kind, standalone_kind
 from smartpretrain.convert.map_builder import MapBuilder
 from smartpretrain.schema import EdgeType, MarkType, PolylineType, RoadEdgeType, TurnDirection
@@ -45,9 +47,10 @@ def projector() -> UtmProjector:
     return UtmProjector(Origin(0.0, 0.0))
 
 
-# Lane links come from the routing graphs of these road users (lanelet2 leaves a bus or bicycle lane out of the
-# plain vehicle's graph; their union links every lane a vehicle or a bicycle may use).
-ROUTING_PARTICIPANTS = ("Vehicle", "VehicleBus", "Bicycle")
+# Lane links come from the routing graphs of these road users: lanelet2 leaves a bus or bicycle lane out of the
+# plain vehicle's graph, so a map holding such lanelets is also routed for buses / bicycles (the union links every
+# lane a vehicle or a bicycle may use); a graph costs ~0.1 s, so only the ones the map needs are built.
+ROUTING_PARTICIPANTS = {"Vehicle": None, "VehicleBus": {"bus_lane"}, "Bicycle": {"bicycle_lane", "shared_walkway"}}
 
 
 def traffic_rules(participant: str = "Vehicle"):
@@ -58,7 +61,12 @@ def traffic_rules(participant: str = "Vehicle"):
 
 @dataclass(frozen=True)
 class MapTemplate:
-    """A map's polylines (world metres, concatenated) with their attributes and links, before any origin."""
+    """A map's polylines (world metres, concatenated) with their attributes and links, before any origin.
+
+    Every case of a location has the same map, so it is resampled once per spacing (in float64 world metres) and a
+    case only checks the coordinate bound around its origin and subtracts it: the arrays MapBuilder would give
+    for the same polylines and links (a test compares the two), at a fraction of the cost.
+    """
 
     points: np.ndarray  # [P, 3]
     counts: np.ndarray  # [M]
@@ -72,16 +80,39 @@ class MapTemplate:
     speed_limit_mps: np.ndarray
     edges: np.ndarray  # [E, 3]: src, dst, EdgeType
     num_lanes: int
+    _resampled: dict = field(default_factory=dict, compare=False, repr=False)
 
-    def build(self, origin: np.ndarray, config: ConvertConfig) -> dict[str, np.ndarray]:
-        """The schema map arrays of this map around `origin`, resampled at the config's spacing."""
+    @property
+    def offsets(self) -> np.ndarray:
+        return np.concatenate([[0], np.cumsum(self.counts)]).astype(np.int64)
+
+    def builder(self) -> MapBuilder:
+        """The map as a MapBuilder (the generic path; `build` gives its result faster)."""
         builder = MapBuilder()
         builder.extend(self.points, self.counts, self.polyline_type, self.source_id, lane_type=self.lane_type,
                        mark_type=self.mark_type, road_edge_type=self.road_edge_type,
                        turn_direction=self.turn_direction, has_traffic_control=self.has_traffic_control,
                        speed_limit_mps=self.speed_limit_mps)
         builder.link_typed(self.edges[:, 0], self.edges[:, 2], self.edges[:, 1])
-        return builder.build(origin, config.map_spacing_m, config.map_tolerance_m)
+        return builder
+
+    def build(self, origin: np.ndarray, config: ConvertConfig) -> dict[str, np.ndarray]:
+        """The schema map arrays of this map around `origin`, resampled at the config's spacing."""
+        offsets = self.offsets
+        check_map_points(self.points, offsets, self.source_id, origin)
+        key = (config.map_spacing_m, config.map_tolerance_m)
+        if key not in self._resampled:
+            self._resampled[key] = resample_polylines(self.points, offsets, *key)
+        points, new_offsets = self._resampled[key]
+        edges = self.edges.reshape(-1, 3)
+        return {"map_points": (points - origin).astype(np.float32), "polyline_offsets": new_offsets.astype(np.int32),
+                "polyline_type": self.polyline_type, "polyline_source_id": self.source_id,
+                "lane_type": self.lane_type, "mark_type": self.mark_type, "road_edge_type": self.road_edge_type,
+                "is_intersection": np.zeros(len(self.counts), dtype=bool), "turn_direction": self.turn_direction,
+                "has_traffic_control": self.has_traffic_control, "speed_limit_mps": self.speed_limit_mps,
+                "edge_index": edges[:, :2].astype(np.int32), "edge_type": edges[:, 2].astype(np.uint8),
+                "external_edge_src": np.zeros(0, dtype=np.int32), "external_edge_type": np.zeros(0, dtype=np.uint8),
+                "external_edge_target_id": np.zeros(0, dtype=np.int64)}
 
 
 class _Polylines:
@@ -178,7 +209,10 @@ def lane_links(lanelet_map) -> dict[int, set[tuple[int, int]]]:
     following -> SUCCESSOR, previous -> PREDECESSOR, the lane beside on the left / right, whether or not the line
     between may be crossed (`left` or `adjacentLeft`) -> LEFT_NEIGHBOR / RIGHT_NEIGHBOR."""
     links: dict[int, set[tuple[int, int]]] = {}
-    for participant in ROUTING_PARTICIPANTS:
+    subtypes = {dict(lanelet.attributes).get("subtype") for lanelet in lanelet_map.laneletLayer}
+    for participant, needed_for in ROUTING_PARTICIPANTS.items():
+        if needed_for is not None and not subtypes & needed_for:
+            continue
         graph = lanelet2.routing.RoutingGraph(lanelet_map, traffic_rules(participant))
         for lanelet in lanelet_map.laneletLayer:
             found = links.setdefault(lanelet.id, set())

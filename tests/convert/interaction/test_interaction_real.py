@@ -243,3 +243,19 @@ def test_other_slicing_options_give_the_rule_s_count(real_root: Path, csv_rows, 
     (shard_set,) = ShardSet.resolve(tmp_path / "interaction" / "recorded")
     first = next(iter(shard_set.iter_samples())).scenario
     assert (first.num_native_steps, first.current_step) == (45, 19)
+
+
+def test_the_map_resampled_once_equals_the_map_builder_s(real_root: Path) -> None:
+    """Each location's map is resampled once and shifted per case: exactly the generic MapBuilder's arrays."""
+    from smartpretrain.convert.config import ConvertConfig
+    from smartpretrain.convert.interaction.lanelet_map import parse_map
+
+    template = parse_map(real_root / "maps" / f"{SCENE}.osm")
+    for spacing, origin in ((1.0, np.array([1013.972, 1028.383, 0.0])), (0.5, np.array([950.5, 1001.25, 0.0])),
+                            (1.0, np.array([1100.0, 960.0, 0.0]))):
+        config = ConvertConfig("interaction", map_spacing_m=spacing)
+        fast = template.build(origin, config)
+        generic = template.builder().build(origin, config.map_spacing_m, config.map_tolerance_m)
+        assert fast.keys() == generic.keys()
+        for name, value in generic.items():
+            assert fast[name].dtype == value.dtype and np.array_equal(fast[name], value, equal_nan=True), name
