@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import csv
 import math
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -197,10 +198,11 @@ _CACHE: dict[tuple, TrackTable | SkipScenario] = {}
 
 
 def _key(paths: list[Path]) -> tuple:
+    """Which files, as they are now: a file rewritten in place (other size or mtime) is parsed again."""
     parts = []
     for p in paths:
-        stat = p.stat()
-        parts.append((str(p.resolve()), stat.st_size, stat.st_mtime_ns))
+        stat = os.stat(p)
+        parts.append((os.path.abspath(p), stat.st_size, stat.st_mtime_ns))
     return tuple(parts)
 
 
