@@ -14,7 +14,8 @@ from smartpretrain.convert.datasets import DATASETS, ENTRY_POINT_GROUP, PluginEr
 from smartpretrain.convert.plugin import DatasetOption, DatasetPlugin, LazyFunction
 from typer.main import get_command
 
-BUILT_IN = ("argoverse1", "argoverse2", "waymo")
+BUILT_IN = ("argoverse1", "argoverse2", "interaction", "waymo")
+LEGACY_RECIPES = ("argoverse1", "argoverse2", "waymo")  # the datasets that were built in before the plug-ins
 
 
 def test_the_built_ins_are_listed_as_entry_points_and_found_in_their_folders() -> None:
@@ -51,8 +52,10 @@ def test_the_recipe_of_the_built_ins_keeps_its_layout() -> None:
     over them decides whether an existing folder resumes (config.py, LEGACY_RECIPE)."""
     keys = ["dataset", "map_spacing_m", "map_tolerance_m", "horizon", "track_filter", "shard_size", "codec",
             "map_radius_m", "map_fingerprint", "converter_version", "schema_version"]
-    for dataset in BUILT_IN:
+    for dataset in LEGACY_RECIPES:
         assert list(ConvertConfig(dataset).as_dict()) == keys
+    assert list(ConvertConfig("interaction").as_dict()) == [*keys[:7], "history_steps", "future_steps",
+                                                          "stride_steps", *keys[9:]]
     assert ConvertConfig("argoverse2").as_dict()["map_radius_m"] is None
     assert ConvertConfig("waymo").as_dict()["map_fingerprint"] == ""
     # The hash of today's AV2 default recipe, written out: a change here would refuse every existing AV2 folder.
@@ -87,12 +90,33 @@ def test_av1_options_are_checked_defaulted_and_derived(tmp_path: Path) -> None:
     dict(name="Bad Name"), dict(name="sample"),
     dict(options=(DatasetOption("x", float, "a"), DatasetOption("x", float, "b"))),
     dict(sample_splits=None, write_sample=lambda *a: ""),
+    dict(discover_options=("stride",)),  # names no option of the plug-in
 ])
 def test_a_malformed_plugin_is_refused_when_declared(bad: dict) -> None:
     fields = dict(name="ok", summary="s", src_help="h", source=get_dataset("argoverse2").source,
                   discover=lambda src, split: {}, read=lambda *a: None, inputs=lambda item: [])
     with pytest.raises(ValueError):
         DatasetPlugin(**{**fields, **bad})
+
+
+def test_discovery_gets_the_options_the_plugin_declares_for_it() -> None:
+    """A plug-in whose items depend on its options (INTERACTION: how recordings are cut into cases) names them in
+    `discover_options`; `find_items` passes their values from the config, and nothing to a plug-in that names none."""
+    from types import SimpleNamespace
+
+    seen: list[tuple] = []
+
+    def discover(src, split, **options):
+        seen.append((src, split, options))
+        return {"train": []}
+
+    fields = dict(summary="s", src_help="h", source=get_dataset("argoverse2").source, discover=discover,
+                  read=lambda *a: None, inputs=lambda item: [],
+                  options=(DatasetOption("stride", int, "frames", default=20), DatasetOption("other", int, "o")))
+    config = SimpleNamespace(option={"stride": 7, "other": 1}.__getitem__)
+    DatasetPlugin(name="strided", discover_options=("stride",), **fields).find_items(Path("x"), "val", config)
+    DatasetPlugin(name="plain", **fields).find_items(Path("y"), None, config)
+    assert seen == [(Path("x"), "val", {"stride": 7}), (Path("y"), None, {})]
 
 
 def test_every_registered_dataset_is_a_command_with_its_own_options() -> None:
@@ -126,7 +150,7 @@ def test_an_unknown_dataset_is_refused_naming_the_known_ones(tmp_path: Path, sp_
     result = sp_convert("sample", "nuscenes", "--out", tmp_path)
     assert result.exit_code == 2
     assert all(name in result.output for name in BUILT_IN), result.output
-    with pytest.raises(PluginError, match="known: argoverse1, argoverse2, (.+, )?waymo"):
+    with pytest.raises(PluginError, match="known: argoverse1, argoverse2, interaction, lyft, waymo"):
         get_dataset("nuscenes")
     with pytest.raises(ValueError, match="unknown dataset 'nuscenes'"):
         ConvertConfig("nuscenes")

@@ -4,8 +4,8 @@ step deleted gives the same sample as the full scenario, except the fields the b
 "Deleted" is what a test split looks like: agents observed only after the current step are gone, later steps
 are unobserved and zero, the scenario ends at the current step. The test runs for every registered backbone
 (a new one is covered the day it registers) and for each option that changes what a model reads, on generated
-AV2/AV1/WOMD/Lyft scenes and on the real samples when they are present. Comparing the featurized samples covers the
-agent set, its order, each agent's frame and every input tensor at once.
+AV2/AV1/WOMD/Lyft/INTERACTION scenes and on the real samples when they are present. Comparing the featurized
+samples covers the agent set, its order, each agent's frame and every input tensor at once.
 """
 
 from __future__ import annotations
@@ -26,6 +26,9 @@ from smartpretrain.convert.argoverse2.write import write_sample as write_av2
 from smartpretrain.convert.config import ConvertConfig
 from smartpretrain.convert.lyft.read import read_scenario as read_lyft
 from smartpretrain.convert.lyft.write import write_sample as write_lyft
+from smartpretrain.convert.interaction.layout import discover as discover_interaction
+from smartpretrain.convert.interaction.read import read_scenario as read_interaction
+from smartpretrain.convert.interaction.write import write_recordings as write_interaction
 from smartpretrain.convert.waymo.discover import discover as discover_womd
 from smartpretrain.convert.waymo.read import read_scenario as read_womd
 from smartpretrain.convert.waymo.write import write_sample as write_womd
@@ -103,6 +106,10 @@ def scenarios(tmp_path_factory: pytest.TempPathFactory) -> list[Scenario]:
     zarr_path, map_path, _ = write_lyft(root / "lyft", 1, 5, progress=False)
     out.append(read_lyft(f"{zarr_path}#000000", "train", ConvertConfig("lyft", horizon=150, track_filter="all",
                                                                         map_path=str(map_path)))[0])
+    write_interaction(root / "interaction", 2, 5, progress=False)
+    interaction = ConvertConfig("interaction", track_filter="all")
+    out += [read_interaction(item, "recorded", interaction)[0]
+            for item in discover_interaction(root / "interaction")["recorded"]]
     real = Path(__file__).resolve().parents[3] / ".." / "shared" / "data" / "real"
     for folder in sorted((real / "argoverse2" / "train").glob("*")) if real.is_dir() else []:
         out.append(read_av2(folder, "train", ConvertConfig("argoverse2", track_filter="all"))[0])
@@ -110,7 +117,10 @@ def scenarios(tmp_path_factory: pytest.TempPathFactory) -> list[Scenario]:
     if record.is_file():
         out += [read_womd(item, "training", ConvertConfig("waymo", track_filter="all"))[0]
                 for item in discover_womd(record)["training"]]
-    assert {s.dataset for s in out} == {"argoverse1", "argoverse2", "waymo", "lyft"}
+    if (real / "interaction" / "maps").is_dir():
+        out += [read_interaction(item, "recorded", interaction)[0]
+                for item in discover_interaction(real / "interaction")["recorded"][20:22]]
+    assert {s.dataset for s in out} == {"argoverse1", "argoverse2", "interaction", "lyft", "waymo"}
     return out
 
 
