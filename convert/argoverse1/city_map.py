@@ -20,7 +20,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from smartpretrain.convert.argoverse1.lane_grid import LaneGrid, boxes_near_points
+from smartpretrain.convert.lane_grid import LaneGrid, boxes_near_points
 
 MAP_GLOB = "pruned_argoverse_*_vector_map.xml"
 DEFAULT_MAP_RADIUS_M = 100.0  # lanes within this distance of any observed agent position are kept

@@ -12,8 +12,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 from smartpretrain.convert.argoverse1.city_map import MAP_GLOB, CityMap, MapFormatError, city_map_path
-from smartpretrain.convert.argoverse1.lane_grid import LaneGrid
 from smartpretrain.convert.argoverse1.map_xml import parse_city_map
+from smartpretrain.convert.lane_grid import LaneGrid
 
 if TYPE_CHECKING:
     from smartpretrain.convert.config import ConvertConfig

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 from smartpretrain.convert.argoverse1.city_map import CityMap, MapFormatError
-from smartpretrain.convert.argoverse1.lane_grid import LaneGrid
+from smartpretrain.convert.lane_grid import LaneGrid
 from smartpretrain.schema import EdgeType, TurnDirection
 
 _LINK_TAGS = {"predecessor": EdgeType.PREDECESSOR, "successor": EdgeType.SUCCESSOR,

@@ -13,8 +13,8 @@ centrelines; links to lanes the crop left out are external edges by source id.
 from __future__ import annotations
 
 import numpy as np
-from smartpretrain.convert.argoverse1.lane_grid import boxes_near_points
 from smartpretrain.convert.config import ConvertConfig
+from smartpretrain.convert.lane_grid import boxes_near_points
 from smartpretrain.convert.lyft.semantic_map import LyftMap, element_key
 from smartpretrain.convert.map_builder import MapBuilder
 from smartpretrain.schema import EdgeType, PolylineType

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 from google.protobuf.message import DecodeError
-from smartpretrain.convert.argoverse1.lane_grid import LaneGrid
+from smartpretrain.convert.lane_grid import LaneGrid
 from smartpretrain.convert.lyft import road_network as rn
 from smartpretrain.convert.lyft.centerline import midline
 from smartpretrain.convert.lyft.geo import deltas_to_world, frame_to_world

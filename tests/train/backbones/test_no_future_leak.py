@@ -24,11 +24,11 @@ from smartpretrain.convert.argoverse1.write import write_sample as write_av1
 from smartpretrain.convert.argoverse2.read import read_scenario as read_av2
 from smartpretrain.convert.argoverse2.write import write_sample as write_av2
 from smartpretrain.convert.config import ConvertConfig
-from smartpretrain.convert.lyft.read import read_scenario as read_lyft
-from smartpretrain.convert.lyft.write import write_sample as write_lyft
 from smartpretrain.convert.interaction.layout import discover as discover_interaction
 from smartpretrain.convert.interaction.read import read_scenario as read_interaction
 from smartpretrain.convert.interaction.write import write_recordings as write_interaction
+from smartpretrain.convert.lyft.read import read_scenario as read_lyft
+from smartpretrain.convert.lyft.write import write_sample as write_lyft
 from smartpretrain.convert.waymo.discover import discover as discover_womd
 from smartpretrain.convert.waymo.read import read_scenario as read_womd
 from smartpretrain.convert.waymo.write import write_sample as write_womd
