@@ -4,7 +4,7 @@ SmartPretrain is model-agnostic because it needs only one thing from a backbone:
 window. Everything else a backbone does (its features, its graph, its decoder and loss) stays behind this class.
 `Backbone` is an `nn.Module` with abstract methods, so the SSL wrapper can copy it for its momentum branch, the
 trainer can move and checkpoint it, and a missing method is an error when the class is instantiated, not deep
-inside a run. Registered families (registry.py) bring their presets and their training recipes (recipe.py).
+inside a run. Registered families (family.py, registry.py) bring their presets and their training recipes (recipe.py).
 
 Conventions every implementation keeps:
 - `featurize(scenario)` reads steps `current_step - history_steps + 1 .. current_step` as history. A pre-training
@@ -24,7 +24,7 @@ Conventions every implementation keeps:
   steps <= current_step only (agent set, frames, features), so deleting the steps after it changes nothing but
   the labels (tests/train/backbones/test_no_future_leak.py checks every registered backbone).
 
-What the next backbones need, and where it goes:
+Where the four families go beyond the basic contract:
 - QCNet (qcnet/: scene-centric; map polygons with typed edges; a DETR-style decoder that reads map tokens and
   per-step agent states): `forward(batch)` is the whole supervised path, so nothing generic decodes from
   embeddings alone (there is no `decode(batch, embeddings)` here; HiVT keeps one of its own). Its SSL embedding
@@ -37,8 +37,8 @@ What the next backbones need, and where it goes:
   objective is a plug-in of the loop (train/runtime/objective.py) that needs the model's tokens before its
   transformer blocks; a backbone offers them by also deriving from `MaskedTokenBackbone` below, and the objective
   refuses any other with a message naming the backbone.
-- HPNet (hpnet/; pre-trained with K = 1 mode token, tiled to 6 for fine-tuning): its family registers the
-  pre-training option `num_modes=1` (registry.py `pretrain_options`: applied by pre-training unless the run gives
+- HPNet (hpnet/; pre-trained with K = 1 mode token, tiled to 6 for fine-tuning): its family declares the
+  pre-training option `num_modes=1` (family.py `pretrain_options`: applied by pre-training unless the run gives
   its own, not written to the encoder file), so fine-tuning builds the preset's K = 6, and its
   `load_encoder_state_dict` tiles the pre-trained token to the six modes.
 """

@@ -2,16 +2,16 @@
 the networks (agent_embedding.py, neighborhood_attention.py, lane_embedding.py, decoder.py), model.py (the Backbone,
 its loss and its tokens for the MAE objective), and here its presets and recipes in the registry."""
 
+from smartpretrain.train.backbones.family import BackboneFamily
 from smartpretrain.train.backbones.forecast_mae.model import ForecastMAE
 from smartpretrain.train.backbones.recipe import Recipe
-from smartpretrain.train.backbones.registry import register
 
-__all__ = ["ForecastMAE"]
+__all__ = ["FAMILY", "ForecastMAE"]
 
 # The official fine-tuning and MAE pre-training configs (conf/config.yaml, trainer_forecast.py, trainer_mae.py): 60
 # epochs, AdamW lr 1e-3, weight decay 1e-4, 10 warm-up epochs (their first epoch at lr/10), cosine to 1e-6.
 _OFFICIAL = dict(epochs=60, lr=1e-3, weight_decay=1e-4, warmup_epochs=10.0, warmup_start_lr=1e-4, final_lr=1e-6)
-register("forecast_mae", ForecastMAE, {
+FAMILY = BackboneFamily("forecast_mae", ForecastMAE, {
     "forecast_mae": {},
     # A small CPU preset for tests and quick runs: width 32, 100 m around the focal agent, 2-layer encoder.
     "forecast_mae32": {"embed_dim": 32, "num_heads": 4, "encoder_depth": 2, "radius": 100.0,

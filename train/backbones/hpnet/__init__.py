@@ -7,11 +7,11 @@ for CPU runs and tests. Pre-training builds every preset with one mode token (`n
 preset's six, tiled from the pre-trained one (model.py).
 """
 
+from smartpretrain.train.backbones.family import BackboneFamily
 from smartpretrain.train.backbones.hpnet.model import HPNet
 from smartpretrain.train.backbones.recipe import Recipe
-from smartpretrain.train.backbones.registry import register
 
-__all__ = ["HPNet"]
+__all__ = ["FAMILY", "HPNet"]
 
 PRESETS = {
     "hpnet": {},
@@ -23,10 +23,11 @@ PRESETS = {
 # Fine-tuning: the released AV1 training (64 epochs, AdamW 3e-4, weight decay 1e-4, 4 warm-up epochs from lr/4 then
 # cosine; batch 2 on each of 8 GPUs). Pre-training: the paper's 128 epochs with HPNet's optimiser settings and a 5%
 # warm-up (no released HPNet pre-training recipe).
-register("hpnet", HPNet, PRESETS,
-         pretrain=Recipe(epochs=128, lr=3e-4, weight_decay=1e-4,
-                         source="the paper's 128 epochs, HPNet's AdamW; one mode token"),
-         finetune=Recipe(epochs=64, lr=3e-4, weight_decay=1e-4, warmup_epochs=4.0, warmup_start_lr=7.5e-5,
-                         source="HPNet (Tang et al., 2024): 64 epochs, AdamW 3e-4, weight decay 1e-4, 4 warm-up "
-                                "epochs, cosine, batch 16"),
-         pretrain_options={"num_modes": 1})
+FAMILY = BackboneFamily(
+    "hpnet", HPNet, PRESETS,
+    pretrain=Recipe(epochs=128, lr=3e-4, weight_decay=1e-4,
+                    source="the paper's 128 epochs, HPNet's AdamW; one mode token"),
+    finetune=Recipe(epochs=64, lr=3e-4, weight_decay=1e-4, warmup_epochs=4.0, warmup_start_lr=7.5e-5,
+                    source="HPNet (Tang et al., 2024): 64 epochs, AdamW 3e-4, weight decay 1e-4, 4 warm-up "
+                           "epochs, cosine, batch 16"),
+    pretrain_options={"num_modes": 1})

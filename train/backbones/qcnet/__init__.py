@@ -7,11 +7,11 @@ Fourier bands, 1 map / 2 agent / 2 decoder layers, radii 150 / 50 / 50 / 150 / 1
 steps so that AV1 and WOMD scenarios give pre-training window pairs, smaller radii) for tests, the demo and benches.
 """
 
+from smartpretrain.train.backbones.family import BackboneFamily
 from smartpretrain.train.backbones.qcnet.model import QCNet
 from smartpretrain.train.backbones.recipe import Recipe
-from smartpretrain.train.backbones.registry import register
 
-__all__ = ["QCNet"]
+__all__ = ["FAMILY", "QCNet"]
 
 PRESETS = {
     "qcnet": {},
@@ -21,7 +21,7 @@ PRESETS = {
                 "a2m_radius": 50.0},
 }
 
-register(
+FAMILY = BackboneFamily(
     "qcnet", QCNet, PRESETS,
     pretrain=Recipe(epochs=32, lr=1.5e-3, weight_decay=0.01, warmup_epochs=15.0, warmup_start_lr=1e-4,
                     final_lr=1e-6, final_weight_decay=0.1,
