@@ -18,7 +18,7 @@ from smartpretrain.train.data.loader import (
     prefetch_factor,
 )
 from smartpretrain.train.data.stream import ShardStream
-from smartpretrain.train.runtime import loop
+from smartpretrain.train.runtime import trainer
 from smartpretrain.train.tasks.pretrain import PretrainConfig, pretrain
 from torch.overrides import TorchFunctionMode
 
@@ -44,7 +44,7 @@ def test_the_run_builds_its_loader_with_the_device_settings(run_shards: Path, tm
             built.append(kwargs)
             super().__init__(*args, **kwargs)
 
-    monkeypatch.setattr(loop, "BatchLoader", Recording)
+    monkeypatch.setattr(trainer, "BatchLoader", Recording)  # what the Trainer builds its loader with
     config = PretrainConfig(shards=[str(run_shards)], out=str(tmp_path / "run"), model="hivt",
                             model_options={"embed_dim": 16, "num_heads": 2, "num_temporal_layers": 1,
                                            "num_global_layers": 1, "local_radius": 20.0, "lane_spacing_m": 10.0},

@@ -22,7 +22,7 @@ from types import FrameType
 import pytest
 import torch
 from smartpretrain.train.backbones import register
-from smartpretrain.train.runtime import loop
+from smartpretrain.train.runtime import trainer
 from smartpretrain.train.ssl.variant import ssl_variant
 from smartpretrain.train.tasks.finetune import FinetuneConfig, finetune
 from smartpretrain.train.tasks.pretrain import PretrainConfig, pretrain
@@ -31,7 +31,7 @@ from torch.overrides import TorchFunctionMode
 
 register("tiny", TinyBackbone, {"tiny10": {"history_steps": 10, "embed_dim": 16}})
 
-PACKAGE = Path(loop.__file__).parents[1]  # .../train
+PACKAGE = Path(trainer.__file__).parents[1]  # .../train
 TINY_HIVT = {"embed_dim": 16, "num_heads": 2, "num_temporal_layers": 1, "num_global_layers": 1,
              "local_radius": 20.0, "lane_spacing_m": 10.0, "dropout": 0.1}
 ALWAYS = {"item", "tolist", "cpu", "numpy", "__bool__", "__float__", "__int__", "__index__", "nonzero",
@@ -87,25 +87,25 @@ class SyncCounter(TorchFunctionMode):
 def count_syncs(run: callable) -> tuple[Counter, int]:
     """Syncs of the training steps of `run()` (model building and checkpointing included; both are rare)."""
     counter = SyncCounter()
-    original = loop.train_step
+    original = trainer.train_step  # what the Trainer calls for each optimizer step
 
     def counted(*args, **kwargs):
         counter.steps += 1
         return original(*args, **kwargs)
 
-    loop.train_step = counted
+    trainer.train_step = counted
     try:
         with counter:
             run()
     finally:
-        loop.train_step = original
+        trainer.train_step = original
     return counter.calls, counter.steps
 
 
 def _own(calls: Counter) -> Counter:
     """Calls outside the backbones and outside the logging of a metrics row."""
     return Counter({k: v for k, v in calls.items()
-                    if not k[0].startswith("backbones/") and not k[0].startswith("runtime/loop.py:logged_scalars")})
+                    if not k[0].startswith("backbones/") and not k[0].startswith("runtime/step.py:logged_scalars")})
 
 
 def test_tiny_pretraining_steps_read_nothing_back_but_the_logged_scalars(run_shards: Path, tmp_path: Path) -> None:
@@ -134,7 +134,7 @@ def test_hivt_steps_read_back_one_edge_count_per_radius_graph(command: str, run_
         calls, steps = count_syncs(lambda: pretrain(config, progress=False))
         # online encoder on window t, momentum encoder on window t' (and on window t for the released variant's
         # intra-window negatives)
-        encodes = 3 if ssl_variant(config.ssl_variant).intra_negatives == "momentum" else 2
+        encodes = 3 if ssl_variant(config.objective_settings()["ssl_variant"]).intra_negatives == "momentum" else 2
     else:
         calls, steps = count_syncs(lambda: finetune(FinetuneConfig(**common), progress=False))
         encodes = 1
