@@ -117,6 +117,13 @@ class Variant:
     def pretrained(self) -> bool:
         return bool(self.sources)
 
+    def objective_options(self) -> dict:
+        """The run's objective options (TCL/TRL, variant and pairs are SmartPretrain's; the MAE's at defaults)."""
+        if self.objective != "smartpretrain":
+            return {}
+        return {"tcl": self.tcl, "trl": self.trl, "ssl_variant": self.ssl_variant,
+                "pair_sampling": self.pair_sampling}
+
 
 ALL3 = ("argoverse2", "argoverse1", "waymo")
 
@@ -324,14 +331,14 @@ def run_variant(variant: Variant, seed: int, sizes: Sizes, data: dict[str, Any],
         options = dict(MODEL_OPTIONS)
         if variant.objective == "mae":
             from smartpretrain.train.data.downstream import future_steps_of
-            from smartpretrain.train.tasks.finetune import first_scenario
+            from smartpretrain.train.tasks.horizons import first_scenario
 
             options["future_steps"] = future_steps_of(first_scenario([data["finetune"]]))
         config = PretrainConfig(shards=shards, out=str(folder / "pretrain"), model=MODEL,
                                 max_steps=sizes.pretrain_steps, batch_size=sizes.pretrain_batch, lr=sizes.pretrain_lr,
                                 warmup_steps=max(1, sizes.pretrain_steps // 20),
-                                tcl=variant.tcl, trl=variant.trl, ssl_variant=variant.ssl_variant,
-                                pair_sampling=variant.pair_sampling, objective=variant.objective, seed=seed,
+                                objective=variant.objective, objective_options=variant.objective_options(),
+                                seed=seed,
                                 workers=0, log_every=5, checkpoint_every=10**9, model_options=options)
         summary = pretrain(config, progress=False)
         encoder = str(export_encoder(folder / "pretrain", folder / "encoder.pt",

@@ -25,14 +25,11 @@ from smartpretrain.train.backbones.layers.scene_tokens import SceneLayout
 from smartpretrain.train.backbones.layers.transformer import TransformerBlock
 from smartpretrain.train.mae.defaults import DEFAULT_AGENT_MASK_RATIO, DEFAULT_LANE_MASK_RATIO, DEFAULT_LOSS_WEIGHTS
 from smartpretrain.train.mae.masking import complementary_agent_mask, lane_mask
+from smartpretrain.train.runtime.objective_plugin import UnsupportedBackbone
 from torch import nn
 from torch.nn import functional as F
 
 GROUPS = ("history", "future", "lane")
-
-
-class UnsupportedBackbone(ValueError):
-    """The backbone does not expose the tokens the MAE masks."""
 
 
 def check_backbone(backbone: Backbone, name: str | None = None) -> None:

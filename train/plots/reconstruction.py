@@ -20,7 +20,8 @@ from smartpretrain.train.data.stream import ShardStream
 from smartpretrain.train.data.views import WindowPair, draw_window_starts, pair_at
 from smartpretrain.train.frames import to_scene_frame
 from smartpretrain.train.runtime.run_folder import load_checkpoint
-from smartpretrain.train.tasks.pretrain import PretrainConfig
+from smartpretrain.train.ssl import OBJECTIVE as SMARTPRETRAIN
+from smartpretrain.train.tasks.configs import PretrainConfig
 
 
 def find_scenario(shards: list[str], scenario_id: str | None, history: int | None = None) -> Scenario:
@@ -42,18 +43,19 @@ def reconstruction_pair(run: Path, scenario: Scenario) -> tuple[WindowPair, np.n
     """The run's epoch-0 pair of `scenario`, the decoded window t' [N, H, 2] in the scene frame, and the true
     window t' of the same N agents."""
     config = PretrainConfig.from_run(run)
-    if config.objective != "smartpretrain":
+    if config.objective != SMARTPRETRAIN.name:
         raise ValueError(f"{run} was pre-trained with --objective {config.objective}: show-reconstruction draws "
                          f"SmartPretrain's window reconstruction (TRL)")
-    if not config.trl:
+    options = config.objective_settings()
+    if not options["trl"]:
         raise ValueError(f"{run} was pre-trained with --no-trl: it has no reconstruction decoder to show")
     backbone = config.backbone()
-    model = config.wrapper(backbone)
+    model = config.trained_module(backbone)
     model.load_state_dict(load_checkpoint(run)["model"])
     model.eval()
     history = backbone.history_steps
     starts = draw_window_starts(scenario.num_native_steps, history, pair_rng(config.seed, 0, scenario),
-                                ordered=config.ordered, sampling=config.pair_sampling)
+                                ordered=options["ordered"], sampling=options["pair_sampling"])
     pair = None if starts is None else pair_at(scenario, starts[0], starts[1], history)
     if pair is None:
         raise ValueError(f"scenario {scenario.scenario_id} gives no window pair for H={history}")

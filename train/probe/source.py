@@ -8,7 +8,8 @@ from pathlib import Path
 
 import torch
 from smartpretrain.train.backbones import Backbone, build
-from smartpretrain.train.tasks.export import ENCODER_FORMAT, encoder_payload
+from smartpretrain.train.tasks.encoder_file import ENCODER_FORMAT
+from smartpretrain.train.tasks.export import encoder_payload
 
 
 def _payload(source: Path, branch: str) -> dict:

@@ -17,7 +17,8 @@ Implementations: SmartPretrain (train/ssl/objective.py: window pairs, TCL + TRL,
 Forecast-MAE's masked autoencoder (train/mae/objective.py, `--objective mae`: whole scenarios as items, the
 backbone's tokens masked and reconstructed in `losses`; it refuses, when built, a backbone that is not a
 `MaskedTokenBackbone` (train/backbones/base.py), naming it) and fine-tuning (train/tasks/finetune.py: downstream
-samples, the backbone's own loss).
+samples, the backbone's own loss). A pre-training objective's registered plug-in (objective_plugin.py) says how a
+run builds this object (`build_loop`) around the module it trains.
 """
 
 from __future__ import annotations

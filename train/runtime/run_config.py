@@ -1,60 +1,111 @@
 """The options every training run has, shared by pre-training and fine-tuning; stored as the run's config.json.
 
-A subclass names its command, adds its own options and may change a default by declaring the field again.
-`from_run` reads a run folder's config.json back (keys the class does not know, e.g. the derived `total_steps`,
-are ignored), so `--resume` and the tools that open a run use exactly the options it was started with.
+Each field is an option (runtime/options.py `option`): its default, help and group (data, model, optimiser,
+runtime) are declared here once, and the CLI, `--config` files and config.json are read against them. A subclass
+names its command, adds its own options and may change a default or a help text by declaring the field again.
 
-The schedule options (epochs, learning rate, weight decay and their schedules) default to None: `with_recipe()`
-fills them from the model's registered recipe for the command (train/backbones/recipe.py) when the run starts, and the
-filled values are what config.json stores.
+config.json holds every option at its top level (flat, as every earlier run folder does) plus what the run derived
+(`total_steps`, ...). `from_options` reads such a flat mapping back (derived keys ignored), so `--resume`, the tools
+that open a run and `--config RUN/config.json` use exactly the options it was started with.
+
+The schedule options (epochs, learning rate, weight decay and their schedules, gradient clipping) default to None:
+`with_recipe()` fills them from the model's registered recipe for the command (train/backbones/recipe.py) when the
+run starts, and the filled values are what config.json stores.
 """
 
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass, field
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, ClassVar, TypeVar
 
+from smartpretrain.train.runtime.options import Option, OptionError, option, options_of
+from smartpretrain.train.runtime.precision_modes import PRECISIONS
+
 if TYPE_CHECKING:  # torch-free at import: the CLI reads these classes' defaults for its --help
-    from smartpretrain.train.runtime.loop import LoopSettings
+    from smartpretrain.train.runtime.loop_settings import LoopSettings
 
 # Options a recipe fills when a run leaves them unset.
 RECIPE_OPTIONS = ("epochs", "lr", "weight_decay", "warmup_epochs", "warmup_start_lr", "final_lr",
                   "final_weight_decay", "grad_clip_norm")
+# What a run writes into config.json beside its options (derived when it starts): ignored when read back.
+DERIVED_KEYS = frozenset({"command", "total_steps", "steps_per_epoch", "world_size", "precision_used",
+                          "init_report"})
+SHARDS_HELP = ("Shard set: a folder (searched for manifest.json), a manifest path or an http(s)/s3/gs URL. Repeat "
+               "to mix several sets (all shuffled together).")
 
 Config = TypeVar("Config", bound="RunConfig")
+
+
+def parse_model_options(items: list[str] | None) -> dict[str, Any]:
+    """["lane_spacing_m=5", "name=x"] → {"lane_spacing_m": 5, "name": "x"} (values read as JSON when they parse)."""
+    import json
+
+    options: dict[str, Any] = {}
+    for item in items or ():
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise OptionError(f"--model-option: {item!r} is not KEY=VALUE")
+        try:
+            options[key] = json.loads(value)
+        except json.JSONDecodeError:
+            options[key] = value
+    return options
+
+
+def _schedule(default: Any, help: str) -> Any:
+    return option(default, help=help, group="optimiser")
 
 
 @dataclass
 class RunConfig:
     command: ClassVar[str] = "run"
 
-    shards: list[str]
-    out: str = "runs/run"
-    model: str = "hivt64"
-    history_steps: int | None = None  # None: the model preset's (fine-tuning: the encoder file's first)
-    epochs: int | None = None  # None: the recipe's
-    max_steps: int | None = None  # caps the run; the schedules span the capped length
-    batch_size: int = 32  # scenarios per rank per step
-    lr: float | None = None  # peak learning rate; None: the recipe's
-    weight_decay: float | None = None  # None: the recipe's
-    warmup_steps: int | None = None  # None: `warmup_epochs` of steps
-    warmup_epochs: float | None = None  # None: the recipe's (whose None is 5% of the run)
-    warmup_start_lr: float | None = None
-    final_lr: float | None = None
-    final_weight_decay: float | None = None  # None: the recipe's (whose None is a constant decay)
-    grad_clip_norm: float | None = None  # None: the recipe's (whose None is no clipping)
-    seed: int = 0
-    workers: int = 2
-    shuffle_buffer: int = 64
-    skip_corrupt: bool = False
-    checkpoint_every: int = 500
-    log_every: int = 10
-    device: str = "auto"
-    precision: str = "auto"  # runtime/precision.py: auto (bf16 on GPUs that support it, else fp32), fp32, bf16, fp16
-    compile: bool = False  # torch.compile the trained module
-    model_options: dict[str, Any] = field(default_factory=dict)
+    shards: list[str] = option(help=SHARDS_HELP, group="data", flag="--shards")
+    out: str = option("runs/run", help="Run folder (config, environment, metrics.csv, checkpoints).",
+                      group="runtime")
+    model: str = option("hivt64", help="Backbone preset, e.g. hivt64, qcnet32 (`sp-train models`).", group="model")
+    history_steps: int | None = option(None, help="Window length H in steps (default: the model preset's, HiVT 20).",
+                                       group="model")
+    epochs: int | None = _schedule(None, "Epochs over the shards (default: the model's recipe).")
+    max_steps: int | None = _schedule(None, "Cap the run at this many steps (schedules span it).")
+    batch_size: int = _schedule(32, "Scenarios per step per process.")
+    lr: float | None = _schedule(None, "AdamW peak learning rate (default: the model's recipe).")
+    weight_decay: float | None = _schedule(
+        None, "AdamW weight decay, never on norms, biases, embeddings (default: the model's recipe).")
+    warmup_steps: int | None = _schedule(None, "Linear warm-up steps (overrides --warmup-epochs).")
+    warmup_epochs: float | None = _schedule(
+        None, "Warm-up length in epochs (default: the recipe's; its default is 5% of the run).")
+    warmup_start_lr: float | None = _schedule(None, "Learning rate at the first warm-up step.")
+    final_lr: float | None = _schedule(None, "Learning rate the cosine ends at.")
+    final_weight_decay: float | None = _schedule(
+        None, "Ramp the weight decay linearly to this over the run (decay group only).")
+    grad_clip_norm: float | None = _schedule(
+        None, "Clip the gradients' total L2 norm to this (default: the model's recipe; most clip nothing).")
+    seed: int = option(0, help="Seed of the shard order, the window draws and the weights.", group="runtime")
+    workers: int = option(2, help="DataLoader worker processes per rank.", group="data")
+    shuffle_buffer: int = option(64, help="Samples shuffled together within the epoch order.", group="data")
+    skip_corrupt: bool = option(False, help="Skip and count corrupt samples.", group="data")
+    checkpoint_every: int = option(500, help="Checkpoint every N steps (and at the end).", group="runtime")
+    log_every: int = option(10, help="Log a metrics row every N steps.", group="runtime")
+    device: str = option("auto", help="auto (GPU if any), cpu or cuda.", group="runtime")
+    precision: str = option(
+        "auto", help="auto (bf16 on a GPU that supports it, fp32 on the CPU), fp32, bf16 or fp16 (with a gradient "
+        "scaler). Autocast for the forward pass; losses and normalisation statistics stay fp32; TF32 matmuls on "
+        "Ampere+.", group="runtime", choices=PRECISIONS)
+    compile: bool = option(False, help="torch.compile the trained module (dynamic shapes; first steps compile).",
+                           group="runtime")
+    model_options: dict[str, Any] = option(
+        help="Backbone constructor option KEY=VALUE, repeatable (e.g. lane_spacing_m=5, dropout=0.0); values are "
+        "read as JSON when they parse, else as strings.", group="model", flag="--model-option",
+        cli_type=list[str], parse=parse_model_options, default_factory=dict)
+
+    @classmethod
+    def options(cls) -> tuple[Option, ...]:
+        """This command's options, in declaration order (the CLI and config files are read against them)."""
+        return options_of(cls)
 
     def with_recipe(self: Config) -> Config:
         """A copy whose unset schedule options come from the model's recipe for this command."""
@@ -67,17 +118,38 @@ class RunConfig:
         return dataclasses.replace(self, **filled)
 
     def settings(self) -> LoopSettings:
-        from smartpretrain.train.runtime.loop import LoopSettings
+        from smartpretrain.train.runtime.loop_settings import LoopSettings
 
         missing = [name for name in ("epochs", "lr", "weight_decay") if getattr(self, name) is None]
         if missing:
             raise ValueError(f"{', '.join(missing)} unset: call with_recipe() first")
         return LoopSettings.of(self, self.command)
 
+    def stored(self) -> dict[str, Any]:
+        """Every option at the top level: what config.json holds (the run adds what it derived)."""
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_options(cls: type[Config], values: Mapping[str, Any], where: str = "options", *, strict: bool = True,
+                     warn: Callable[[str], None] | None = None) -> Config:
+        """A config from a flat mapping of option values (a config.json, a run.toml flattened, CLI flags): values
+        checked against their options, derived keys ignored; an unknown key is an error naming it (`strict`) or
+        ignored (a stored run's config.json: a key an older version wrote must not stop its resume). `warn` hears
+        of keys that are ignored although they are options of something else (another objective's)."""
+        command = values.get("command")
+        if command is not None and command != cls.command:
+            raise OptionError(f"{where} is the config of a {command!r} run, not of {cls.command!r}")
+        table = {o.name: o for o in cls.options()}
+        unknown = sorted(set(values) - set(table) - DERIVED_KEYS)
+        if unknown and strict:
+            raise OptionError(f"{where}: unknown option{'s' if len(unknown) > 1 else ''} {', '.join(unknown)} for "
+                              f"sp-train {cls.command}")
+        if "shards" not in values:
+            raise OptionError(f"{where}: no shards (give at least one --shards)")
+        return cls(**{k: table[k].coerce(v, where) for k, v in values.items() if k in table})
+
     @classmethod
     def from_run(cls: type[Config], run: str | Path) -> Config:
         from smartpretrain.train.runtime.run_folder import RunFolder
 
-        stored = RunFolder(run).read_config()
-        names = {f.name for f in dataclasses.fields(cls)}
-        return cls(**{k: v for k, v in stored.items() if k in names})
+        return cls.from_options(RunFolder(run).read_config(), where=f"{Path(run) / 'config.json'}", strict=False)

@@ -19,7 +19,7 @@ from typing import Any
 import torch
 from smartpretrain.schema import Scenario
 from smartpretrain.train.backbones import Backbone, build
-from smartpretrain.train.data.downstream import DownstreamSamples, future_steps_of
+from smartpretrain.train.data.downstream import DownstreamSamples
 from smartpretrain.train.data.stream import ShardStream
 from smartpretrain.train.runtime.launch import finished, launch, shutdown
 from smartpretrain.train.runtime.loop import run_loop
@@ -27,29 +27,9 @@ from smartpretrain.train.runtime.objective import Objective
 from smartpretrain.train.runtime.precision import autocast_off
 from smartpretrain.train.runtime.run_folder import RunFolder
 from smartpretrain.train.tasks.configs import FinetuneConfig
-from smartpretrain.train.tasks.export import load_encoder, read_encoder
+from smartpretrain.train.tasks.encoder_file import load_encoder
+from smartpretrain.train.tasks.horizons import resolve_horizons
 from torch import nn
-
-
-def first_scenario(shards: list[str], skip_corrupt: bool = False) -> Scenario:
-    stream = ShardStream(shards, shuffle_buffer=1, skip_corrupt=skip_corrupt)
-    for scenario in stream:
-        return scenario
-    raise ValueError(f"{shards} hold no scenario")
-
-
-def resolve_horizons(config: FinetuneConfig) -> tuple[int | None, int]:
-    """(history_steps or None for the preset's, future_steps) of a run, from the options, encoder and data."""
-    history = config.history_steps
-    if history is None and config.init is not None:
-        history = int(read_encoder(config.init)["history_steps"])
-    future = config.future_steps
-    if future is None:
-        future = future_steps_of(first_scenario(config.shards, config.skip_corrupt))
-        if future < 1:
-            raise ValueError(f"{config.shards} have no future steps after the current step (a test split?): "
-                             f"give --future-steps or fine-tune on a split with labels")
-    return history, future
 
 
 def build_backbone(model: str, history_steps: int | None, future_steps: int, options: dict[str, Any]) -> Backbone:
@@ -108,7 +88,7 @@ def finetune(config: FinetuneConfig, *, resume: str | Path | None = None, stop_a
                       f"(trained fresh), {len(report.unexpected)} unexpected")
         stream = ShardStream(config.shards, seed=config.seed, shuffle_buffer=config.shuffle_buffer,
                              skip_corrupt=config.skip_corrupt, batch_size=config.batch_size)
-        stored = {**dataclasses.asdict(config), "history_steps": backbone.history_steps,
+        stored = {**config.stored(), "history_steps": backbone.history_steps,
                   "future_steps": backbone.future_steps}
         if report is not None:
             stored["init_report"] = dataclasses.asdict(report)

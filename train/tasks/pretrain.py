@@ -1,10 +1,10 @@
 """Pre-training: shards → the run's objective around the backbone, in the shared loop (runtime/loop.py).
 
-Objectives (`PretrainConfig.objective`): SmartPretrain (default; window pairs → TCL + TRL, ssl/objective.py) or the
-model's own masked autoencoder (`mae`: whole scenarios → masked reconstruction, mae/objective.py; token backbones
-only). The MAE reconstructs futures, so its backbone's future length comes from the data (the first scenario of
-the shards, as fine-tuning does) unless `--model-option future_steps=...` says otherwise; it is written into the
-run's model options, so resume and export rebuild the same model.
+The objective is a registered plug-in (`PretrainConfig.objective`; train/runtime/objectives.py): SmartPretrain by
+default (window pairs → TCL + TRL, ssl/), or e.g. the model's own masked autoencoder (`mae`, mae/). An objective
+that trains on futures (`needs_future`) gets its backbone's future length from the data (the first scenario of the
+shards, as fine-tuning does) unless `--model-option future_steps=...` says otherwise; it is written into the run's
+model options, so resume and export rebuild the same model.
 """
 
 from __future__ import annotations
@@ -14,12 +14,12 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import torch
-from smartpretrain.train.data.downstream import future_steps_of
 from smartpretrain.train.data.stream import ShardStream
 from smartpretrain.train.runtime.launch import Launch, finished, launch, shutdown
 from smartpretrain.train.runtime.loop import run_loop
 from smartpretrain.train.runtime.run_folder import RunFolder
 from smartpretrain.train.tasks.configs import PretrainConfig
+from smartpretrain.train.tasks.horizons import data_future_steps
 
 if TYPE_CHECKING:
     from smartpretrain.train.backbones import Backbone
@@ -27,16 +27,12 @@ if TYPE_CHECKING:
 
 
 def with_data_future(config: PretrainConfig) -> PretrainConfig:
-    """An MAE config whose model options name the data's future length (unchanged for SmartPretrain, or when the
-    options already name one)."""
-    if config.objective != "mae" or "future_steps" in config.model_options:
+    """A config whose model options name the data's future length when its objective trains on futures (unchanged
+    otherwise, or when the options already name one)."""
+    if not config.plugin().needs_future or "future_steps" in config.model_options:
         return config
-    from smartpretrain.train.tasks.finetune import first_scenario
-
-    future = future_steps_of(first_scenario(config.shards, config.skip_corrupt))
-    if future < 1:
-        raise ValueError(f"{config.shards} have no future steps after the current step (a test split?): the MAE "
-                         f"reconstructs futures; pre-train it on a split with them")
+    fix = f"--objective {config.objective} reconstructs futures; pre-train it on a split with them"
+    future = data_future_steps(config.shards, config.skip_corrupt, fix)
     return dataclasses.replace(config, model_options={**config.model_options, "future_steps": future})
 
 
@@ -61,7 +57,7 @@ def pretrain(config: PretrainConfig, *, resume: str | Path | None = None, stop_a
     `stop_after_steps`: leave after this many steps of this invocation, with a checkpoint, without changing the
     schedules (for time-boxed jobs; `--resume` continues where it stopped).
     """
-    config = with_data_future(config.with_recipe())
+    config = with_data_future(config.with_recipe().with_objective())
     layout = launch(config.device)
     try:
         torch.manual_seed(config.seed)
@@ -70,7 +66,7 @@ def pretrain(config: PretrainConfig, *, resume: str | Path | None = None, stop_a
         stream = ShardStream(config.shards, weights=config.weights, seed=config.seed,
                              shuffle_buffer=config.shuffle_buffer, skip_corrupt=config.skip_corrupt,
                              batch_size=config.batch_size)
-        stored = {**dataclasses.asdict(config), "history_steps": backbone.history_steps}
+        stored = {**config.stored(), "history_steps": backbone.history_steps}
         summary = run_loop(config.plug_in(model), stream, config.settings(), RunFolder(config.out), layout,
                            config=stored, resume=resume, stop_after_steps=stop_after_steps, progress=progress,
                            tensorboard=tensorboard, observer=probe_observer(config, backbone, layout),

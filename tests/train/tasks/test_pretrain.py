@@ -159,7 +159,7 @@ def single_process_reference(shards: str, cfg: PretrainConfig, world: int) -> tu
     cfg = cfg.with_recipe()
     torch.manual_seed(cfg.seed)
     backbone = cfg.backbone()
-    model = cfg.wrapper(backbone)
+    model = cfg.trained_module(backbone)
     chunks = []
     for rank in range(world):
         stream = ShardStream([shards], seed=cfg.seed, shuffle_buffer=cfg.shuffle_buffer, rank=rank, world_size=world,

@@ -1,0 +1,76 @@
+"""`sp-train finetune`: its options generated from FinetuneConfig (run_options.py)."""
+
+from __future__ import annotations
+
+import inspect
+import json
+from pathlib import Path
+from typing import Any
+
+import typer
+from smartpretrain.train.commands.common import check_tensorboard, clear_errors, is_main_process, refuse_used_out
+from smartpretrain.train.commands.run_options import config_option, layered, run_command
+from smartpretrain.train.runtime.options import OptionError
+from smartpretrain.train.tasks.configs import FinetuneConfig
+
+DOC = """Fine-tune a backbone with its own supervised loss on downstream samples (or train it from scratch). Every
+option can also come from --config FILE."""
+
+
+def fixed_parameters() -> list[inspect.Parameter]:
+    keyword = inspect.Parameter.KEYWORD_ONLY
+    return [
+        config_option(),
+        inspect.Parameter("resume", keyword, annotation=Path | None, default=typer.Option(
+            None, help="Continue a fine-tuning run (its folder).")),
+        inspect.Parameter("progress", keyword, annotation=bool, default=typer.Option(
+            True, "--progress/--no-progress", help="tqdm progress bar.")),
+        inspect.Parameter("tensorboard", keyword, annotation=bool | None, default=typer.Option(
+            None, "--tensorboard/--no-tensorboard", show_default=False,
+            help="TensorBoard event files in RUN/tensorboard/ beside metrics.csv (`tensorboard --logdir RUN`); "
+            "default: on when the tensorboard package is installed.")),
+    ]
+
+
+def new_config(file: Path | None, given: dict[str, Any]) -> FinetuneConfig:
+    """The config of a new run: defaults < --config < flags; with --init, the model and its options are the
+    encoder file's (the run's --model-option values on top)."""
+    values = layered(FinetuneConfig, file, given, FinetuneConfig.options())
+    if values.get("init") is not None:
+        from smartpretrain.train.tasks.encoder_file import read_encoder
+
+        with clear_errors():
+            encoder = read_encoder(values["init"])
+        values["model"] = str(encoder["model"])
+        values["model_options"] = {**encoder.get("model_options", {}), **(values.get("model_options") or {})}
+    try:
+        return FinetuneConfig.from_options(values, str(file) if file else "options")
+    except OptionError as exc:
+        raise typer.BadParameter(str(exc), param_hint="--config" if file else None) from exc
+
+
+def run(*, config: Path | None, resume: Path | None, progress: bool, tensorboard: bool | None,
+        given: dict[str, Any]) -> None:
+    from smartpretrain.train.tasks.finetune import finetune
+
+    to_tensorboard = check_tensorboard(tensorboard)
+    if resume is not None:
+        if config is not None:
+            raise typer.BadParameter("--resume continues a run with its stored config; --config starts a new one",
+                                     param_hint="--config")
+        with clear_errors():
+            run_config = FinetuneConfig.from_run(resume)
+    else:
+        if "shards" not in given and config is None:
+            raise typer.BadParameter("give at least one --shards", param_hint="--shards")
+        run_config = new_config(config, given)
+    with clear_errors():
+        if resume is None:
+            refuse_used_out(run_config.out)
+        summary = finetune(run_config, resume=resume, progress=progress, tensorboard=to_tensorboard)
+    if is_main_process():
+        typer.echo(json.dumps(summary, indent=2))
+
+
+def command() -> Any:
+    return run_command(FinetuneConfig, run, fixed_parameters(), DOC)
