@@ -68,14 +68,14 @@ def formats() -> list[str]:
 
 
 def official_checkpoint(family: str) -> OfficialCheckpoint:
-    from smartpretrain.train.backbones.official import OfficialCheckpoint
+    """The family's `official` declaration (its FAMILY object, from its official.py)."""
+    from smartpretrain.train.backbones.registry import family as family_plugin
 
     if family not in formats():
         raise ImportCheckpointError(f"--format {family!r}: no such format; one of {', '.join(formats())}")
-    declared = getattr(importlib.import_module(f"{BACKBONES}.{family}.{OFFICIAL_MODULE}"), "OFFICIAL_CHECKPOINT",
-                       None)
-    if not isinstance(declared, OfficialCheckpoint):
-        raise ImportCheckpointError(f"{BACKBONES}.{family}.{OFFICIAL_MODULE} exports no OFFICIAL_CHECKPOINT")
+    declared = family_plugin(family).official
+    if declared is None:
+        raise ImportCheckpointError(f"the {family} family declares no official checkpoint format")
     return declared
 
 
@@ -162,7 +162,7 @@ def import_checkpoint(fmt: str, checkpoint: Path | str, out: Path | str, *, mode
     from smartpretrain.train.backbones import build
     from smartpretrain.train.backbones.registry import family_of
     from smartpretrain.train.runtime.run_folder import RunFolder
-    from smartpretrain.train.tasks.export import ENCODER_FILE
+    from smartpretrain.train.tasks.encoder_file import ENCODER_FILE
 
     path, out = Path(checkpoint), Path(out)
     official = official_checkpoint(fmt)

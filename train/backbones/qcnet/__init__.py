@@ -8,11 +8,12 @@ Fourier bands, 1 map / 2 agent / 2 decoder layers, radii 150 / 50 / 50 / 150 / 1
 steps so that AV1 and WOMD scenarios give pre-training window pairs, smaller radii) for tests, the demo and benches.
 """
 
+from smartpretrain.train.backbones.family import BackboneFamily
 from smartpretrain.train.backbones.qcnet.model import QCNet
+from smartpretrain.train.backbones.qcnet.official import OFFICIAL_CHECKPOINT
 from smartpretrain.train.backbones.recipe import Recipe
-from smartpretrain.train.backbones.registry import register
 
-__all__ = ["QCNet"]
+__all__ = ["FAMILY", "QCNet"]
 
 PRESETS = {
     "qcnet": {},
@@ -22,7 +23,7 @@ PRESETS = {
                 "a2m_radius": 50.0},
 }
 
-register(
+FAMILY = BackboneFamily(
     "qcnet", QCNet, PRESETS,
     pretrain=Recipe(epochs=32, lr=1.5e-3, weight_decay=0.01, warmup_epochs=15.0, warmup_start_lr=1e-4,
                     final_lr=1e-6, final_weight_decay=0.1,
@@ -31,4 +32,5 @@ register(
     finetune=Recipe(epochs=64, lr=5e-4, weight_decay=1e-4, warmup_epochs=0.0,
                     source="QCNet's official defaults (predictors/qcnet.py): 64 epochs, AdamW 5e-4, weight decay "
                            "1e-4, cosine to 0 over T_max = 64, no warm-up"),
+    official=OFFICIAL_CHECKPOINT,
 )
