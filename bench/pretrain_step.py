@@ -140,7 +140,7 @@ def run_kind(kind: str, args: argparse.Namespace, precision: str | None = None, 
         model = MaskedAutoencoder(backbone).to(device)
         objective = MAEObjective(model)
         batch = collate_scenes(backbone, scenes)
-        agents = int(batch.num_agents)
+        agents = int(batch.scenes.num_agents)
     elif kind == "supervised":
         model = backbone.to(device)
         objective = FinetuneObjective(backbone)

@@ -11,6 +11,9 @@ The reconstruction target of a training agent is its window t' in the frame of t
 the anchor's last step: the pose `agent_index(anchor)` gives for its row (HiVT: its last observed displacement).
 A decoder reading a frame-invariant embedding can only reproduce a target in a frame the encoder itself sees.
 
+Each training agent also carries its scenario's source dataset, as an integer code into the batch's `sources`
+table (the run's, data/sources.py: the same on every rank), so the losses can be followed per dataset.
+
 For DataLoader workers, pass `functools.partial(collate_pair_batch, backbone)` (a top-level function, picklable;
 `make_collate` builds it). The backbone is pickled with it under the spawn start method, weights included, and
 only its featurize/collate/agent_index are used there.
@@ -26,6 +29,7 @@ from typing import Any
 import numpy as np
 import torch
 from smartpretrain.train.backbones.base import AgentIndex, Backbone
+from smartpretrain.train.data.sources import source_codes
 from smartpretrain.train.data.views import WindowPair
 from smartpretrain.train.frames import to_agent_frame
 
@@ -39,7 +43,7 @@ class PairBatch:
     `target_rows` [N] int64 = its row in `encode(anchor)` / `encode(target)`; `recon_target` [N, H, 2] float32
     (window t' in the backbone's frame of the agent at the anchor's last step, module doc); `gap_s` [N] float32 =
     (t' - t)·dt in seconds (decoder input, independent of each dataset's step length); `scene` [N] int64 (pair
-    index); `track_ids`.
+    index); `source` [N] int64 (its scenario's dataset, a code into `sources`, the code → name table); `track_ids`.
     `num_dropped`: training agents the backbone dropped from a window (so dropped from the losses).
     """
 
@@ -53,6 +57,8 @@ class PairBatch:
     track_ids: list[str]
     num_scenes: int
     scenario_ids: list[str]
+    source: torch.Tensor
+    sources: tuple[str, ...]
     num_dropped: int = 0
 
     @property
@@ -71,6 +77,8 @@ class PairBatch:
             recon_target=self.recon_target.to(device, non_blocking=True),
             gap_s=self.gap_s.to(device, non_blocking=True),
             scene=self.scene.to(device, non_blocking=True),
+            source=self.source.to(device, non_blocking=True),
+            sources=self.sources,
             track_ids=list(self.track_ids),
             num_scenes=self.num_scenes,
             scenario_ids=list(self.scenario_ids),
@@ -91,8 +99,10 @@ def _row_lookup(index: AgentIndex) -> dict[tuple[int, str], int]:
     return lookup
 
 
-def collate_pair_batch(backbone: Backbone, pairs: Sequence[WindowPair]) -> PairBatch:
-    """Featurize and collate both windows of every pair with `backbone`, and map training agents to rows."""
+def collate_pair_batch(backbone: Backbone, pairs: Sequence[WindowPair],
+                       sources: Sequence[str] | None = None) -> PairBatch:
+    """Featurize and collate both windows of every pair with `backbone`, and map training agents to rows.
+    `sources`: the run's dataset table (None: the datasets of these pairs, in order of appearance)."""
     if not pairs:
         raise ValueError("cannot collate an empty list of pairs")
     anchor = backbone.collate([backbone.featurize(p.anchor) for p in pairs])
@@ -119,6 +129,8 @@ def collate_pair_batch(backbone: Backbone, pairs: Sequence[WindowPair]) -> PairB
             gaps.append(pair.gap * pair.anchor.dt)
             track_ids.append(tid)
             targets.append(pair.target_xy[k])
+    table = tuple(dict.fromkeys(p.anchor.dataset for p in pairs)) if sources is None else tuple(sources)
+    codes = source_codes([pairs[b].anchor.dataset for b in scenes], table)
     history = pairs[0].history
     if targets:
         rows = torch.tensor(anchor_rows, dtype=torch.int64)
@@ -133,6 +145,8 @@ def collate_pair_batch(backbone: Backbone, pairs: Sequence[WindowPair]) -> PairB
         recon_target=torch.from_numpy(recon),
         gap_s=torch.tensor(gaps, dtype=torch.float32),
         scene=torch.tensor(scenes, dtype=torch.int64),
+        source=codes,
+        sources=table,
         track_ids=track_ids,
         num_scenes=len(pairs),
         scenario_ids=[p.anchor.scenario_id for p in pairs],
@@ -140,6 +154,7 @@ def collate_pair_batch(backbone: Backbone, pairs: Sequence[WindowPair]) -> PairB
     )
 
 
-def make_collate(backbone: Backbone) -> Callable[[Sequence[WindowPair]], PairBatch]:
+def make_collate(backbone: Backbone,
+                 sources: Sequence[str] | None = None) -> Callable[[Sequence[WindowPair]], PairBatch]:
     """`collate_fn` for a DataLoader (picklable: a partial of a top-level function)."""
-    return functools.partial(collate_pair_batch, backbone)
+    return functools.partial(collate_pair_batch, backbone, sources=None if sources is None else tuple(sources))

@@ -25,6 +25,7 @@ from smartpretrain.train.backbones.layers.scene_tokens import SceneLayout
 from smartpretrain.train.backbones.layers.transformer import TransformerBlock
 from smartpretrain.train.mae.defaults import DEFAULT_AGENT_MASK_RATIO, DEFAULT_LANE_MASK_RATIO, DEFAULT_LOSS_WEIGHTS
 from smartpretrain.train.mae.masking import complementary_agent_mask, lane_mask
+from smartpretrain.train.runtime.per_source import COUNT_PREFIX, SUM_PREFIX, source_terms
 from torch import nn
 from torch.nn import functional as F
 
@@ -43,6 +44,32 @@ def check_backbone(backbone: Backbone, name: str | None = None) -> None:
             f"--objective mae masks a model's input tokens, and {label} ({type(backbone).__name__}) does not expose "
             f"them (it is not a MaskedTokenBackbone); use a token backbone such as forecast_mae, or pre-train "
             f"{label} with the default --objective smartpretrain")
+
+
+def _errors_by_row(prediction: torch.Tensor, target: torch.Tensor, rows: torch.Tensor, points: torch.Tensor,
+                   kind: str) -> tuple[torch.Tensor, torch.Tensor]:
+    # per token row: the summed L1 / squared error over its hidden valid points' coordinates, and how many (the
+    # per-source split of `_reconstruction`'s mean; detached, no host read)
+    chosen = (rows[:, None] & points)[..., None].expand_as(prediction)
+    difference = (prediction.detach() - target).float()
+    error = difference.abs() if kind == "l1" else difference.square()
+    return torch.where(chosen, error, 0.0).flatten(1).sum(1), chosen.flatten(1).sum(1).float()
+
+
+def _per_source(terms: dict[str, tuple[torch.Tensor, torch.Tensor, torch.Tensor]], weights: dict[str, float],
+                scene_source: torch.Tensor, num_sources: int) -> dict[str, torch.Tensor]:
+    # each term's error sum and count per source (rows' sources from `codes`); "loss" per source = the weighted
+    # sum of the source's own term means, counted in scenes
+    out: dict[str, torch.Tensor] = {}
+    total = scene_source.new_zeros(num_sources, dtype=torch.float32)
+    for name, (sums, counts, codes) in terms.items():
+        part = source_terms(name, sums, codes, num_sources, counts=counts)
+        out.update(part)
+        total = total + weights[name] * part[SUM_PREFIX + name] / part[COUNT_PREFIX + name].clamp(min=1.0)
+    scenes = torch.ones_like(scene_source, dtype=torch.float32)
+    out.update(source_terms("loss", scenes, scene_source, num_sources))
+    out[SUM_PREFIX + "loss"] = total * out[COUNT_PREFIX + "loss"]
+    return out
 
 
 def _reconstruction(prediction: torch.Tensor, target: torch.Tensor, rows: torch.Tensor, points: torch.Tensor,
@@ -126,7 +153,8 @@ class MaskedAutoencoder(nn.Module):
             start += n
         return out
 
-    def forward(self, batch: Any) -> dict[str, torch.Tensor]:
+    def forward(self, batch: Any, scene_source: torch.Tensor | None = None,
+                num_sources: int = 0) -> dict[str, torch.Tensor]:
         """"loss" (with graph) and the detached "future_loss", "history_loss", "lane_loss", "num_agents"."""
         backbone = self.backbone
         assert isinstance(backbone, MaskedTokenBackbone)
@@ -141,9 +169,16 @@ class MaskedAutoencoder(nn.Module):
         w_future, w_history, w_lane = self.loss_weights
         keep_in_graph = sum(v.sum() for v in tokens.values.values()) + sum(t.sum() for t in self.mask_tokens.values())
         loss = w_future * terms["future"] + w_history * terms["history"] + w_lane * terms["lane"] + 0.0 * keep_in_graph
+        by_source: dict[str, torch.Tensor] = {}
+        if scene_source is not None:  # the losses per source dataset of the scenes (runtime/per_source.py)
+            rows = {f"{g}_loss": (*_errors_by_row(reconstruction[g], targets[g][0], hidden[g], targets[g][1],
+                                                  "mse" if g == "lane" else "l1"),
+                                  scene_source[tokens.scene[g]]) for g in GROUPS}
+            weights = {"future_loss": w_future, "history_loss": w_history, "lane_loss": w_lane}
+            by_source = _per_source(rows, weights, scene_source, num_sources)
         return {"loss": loss, "future_loss": terms["future"].detach(), "history_loss": terms["history"].detach(),
                 "lane_loss": terms["lane"].detach(),
-                "num_agents": torch.tensor(int(tokens.valid["history"].sum()), device=loss.device)}
+                "num_agents": torch.tensor(int(tokens.valid["history"].sum()), device=loss.device), **by_source}
 
     def encoder_state_dict(self) -> dict[str, torch.Tensor]:
         """The backbone's encoder weights to fine-tune from (an MAE has one branch)."""

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import torch
@@ -19,6 +20,7 @@ from smartpretrain.schema import Scenario
 from smartpretrain.train.backbones.base import Backbone
 from smartpretrain.train.data.downstream import DownstreamSamples
 from smartpretrain.train.data.pairs import SkippedScenario
+from smartpretrain.train.data.sources import run_sources, source_codes
 from smartpretrain.train.data.stream import ShardStream, SkippedSample
 from smartpretrain.train.mae.model import MaskedAutoencoder
 from smartpretrain.train.runtime.objective import Objective
@@ -36,9 +38,23 @@ class WholeScenarios(DownstreamSamples):
                 yield item
 
 
-def collate_scenes(backbone: Backbone, scenarios: Sequence[Scenario]) -> Any:
-    """Scenarios → the backbone's batch (featurized in the loader workers)."""
-    return backbone.collate([backbone.featurize(s) for s in scenarios])
+@dataclass
+class SourcedScenes:
+    """The backbone's batch of scenes, with each scene's source dataset as a code into `sources` (data/sources.py)."""
+
+    scenes: Any
+    source: torch.Tensor  # [num scenes] int64
+    sources: tuple[str, ...]
+
+
+def collate_scenes(backbone: Backbone, scenarios: Sequence[Scenario],
+                   sources: Sequence[str] | None = None) -> SourcedScenes:
+    """Scenarios → the backbone's batch (featurized in the loader workers) and their sources (`sources`: the run's
+    table; None: these scenarios' datasets in order of appearance)."""
+    datasets = [s.dataset for s in scenarios]
+    table = tuple(dict.fromkeys(datasets)) if sources is None else tuple(sources)
+    return SourcedScenes(backbone.collate([backbone.featurize(s) for s in scenarios]),
+                         source_codes(datasets, table), table)
 
 
 class MAEObjective(Objective):
@@ -46,15 +62,20 @@ class MAEObjective(Objective):
 
     def __init__(self, model: MaskedAutoencoder) -> None:
         self.module = model
+        self.sources: tuple[str, ...] | None = None  # the run's dataset table, known once `items` saw the stream
 
     def items(self, stream: ShardStream) -> WholeScenarios:
+        self.sources = run_sources(stream)
         return WholeScenarios(stream)
 
     def collate_fn(self) -> Callable[[list[Any]], Any | None]:
-        return functools.partial(collate_scenes, self.module.backbone)
+        if self.sources is None:  # the codes must index the table the loop logs by (runtime/per_source.py)
+            raise RuntimeError("collate_fn() needs the run's dataset table: call items(stream) first")
+        return functools.partial(collate_scenes, self.module.backbone, sources=self.sources)
 
-    def move(self, batch: Any, device: torch.device) -> Any:
-        return self.module.backbone.to_device(batch, device)
+    def move(self, batch: SourcedScenes, device: torch.device) -> SourcedScenes:
+        return SourcedScenes(self.module.backbone.to_device(batch.scenes, device),
+                             batch.source.to(device, non_blocking=True), batch.sources)
 
-    def losses(self, model: nn.Module, batch: Any) -> dict[str, torch.Tensor]:
-        return model(batch)
+    def losses(self, model: nn.Module, batch: SourcedScenes) -> dict[str, torch.Tensor]:
+        return model(batch.scenes, scene_source=batch.source, num_sources=len(batch.sources))

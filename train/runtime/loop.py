@@ -35,6 +35,9 @@ when they are close, the input pipeline is the bottleneck (bench/pipeline_vs_ste
 Skips are reported, not hidden: counted by reason (and corrupt samples named: shard, key, reason) in the summary,
 as `skipped` / `skipped_corrupt` columns of metrics.csv (running totals over all ranks), and each corrupt sample
 as a warning line when the batch that skipped it arrives (the records travel from the workers in the batches).
+
+Each metrics row also holds every loss per source dataset (`tcl/<dataset>`, ...: runtime/per_source.py), summed
+on the device between rows and read, pooled over ranks, with the row.
 """
 
 from __future__ import annotations
@@ -59,12 +62,14 @@ from smartpretrain.schema.storage import RemoteError
 from smartpretrain.schema.versioning import SchemaVersionError
 from smartpretrain.train.data.loader import BatchLoader, loader_settings
 from smartpretrain.train.data.pairs import SkippedScenario
+from smartpretrain.train.data.sources import run_sources
 from smartpretrain.train.data.stream import ShardStream, SkippedSample
 from smartpretrain.train.runtime.launch import Launch, all_true, gather_objects, mean_over_ranks
 from smartpretrain.train.runtime.metrics_sink import MetricsSink, run_sink
 from smartpretrain.train.runtime.objective import Objective
 from smartpretrain.train.runtime.observer import StepObserver
 from smartpretrain.train.runtime.optim import build_optimizer
+from smartpretrain.train.runtime.per_source import SourceTally
 from smartpretrain.train.runtime.precision import Precision, enable_tf32, resolve_precision
 from smartpretrain.train.runtime.run_folder import RunFolder, RunFolderError, load_checkpoint
 from torch import nn
@@ -380,6 +385,7 @@ def run_loop(objective: Objective, stream: ShardStream, settings: LoopSettings, 
                 "samples": samples, "ranks": ranks, **records, **(checkpoint_extra or {})}, step)
 
     last: dict[str, float] = {}
+    per_source = SourceTally(run_sources(stream))  # tcl/<dataset>, ... (runtime/per_source.py)
     unlogged: dict[str, torch.Tensor] | None = None  # losses of the last step when it logged no row
     timing = _Timing()
     stopped = False
@@ -412,6 +418,7 @@ def run_loop(objective: Objective, stream: ShardStream, settings: LoopSettings, 
             decay.apply(step)
             losses = train_step(objective, trained, item.batch, layout.device, precision, optimizer,
                                 settings.grad_clip_norm)
+            per_source.add(losses)
             scheduler.step()
             extra = objective.after_step(step + 1, total_steps)
             step += 1
@@ -431,7 +438,9 @@ def run_loop(objective: Objective, stream: ShardStream, settings: LoopSettings, 
                 rate = (samples - samples_before) / max(1e-9, time.perf_counter() - started) * layout.world_size
                 bar.set_postfix({**{k: f"{v:.3f}" for k, v in last.items() if k != "num_agents"},
                                  "scen/s": f"{rate:.0f}"}, refresh=False)  # drawn by the next update
+                by_source = per_source.row(layout)
                 sink.scalars(step, {"epoch": epoch, **{k: round(v, 6) for k, v in last.items()},
+                                    **{k: round(v, 6) for k, v in by_source.items()},
                                     "lr": optimizer.param_groups[0]["lr"],
                                     "weight_decay": optimizer.param_groups[0]["weight_decay"], **extra,
                                     "scenarios_per_s": round(rate, 2), **skipped_now, **timing.row()})

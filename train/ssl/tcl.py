@@ -18,6 +18,9 @@ DDP: online embeddings are gathered with gradient, momentum ones without; each r
 returns world_size · Σ_{own i} ℓ_i / N, so that DDP's gradient average over ranks equals the single-process
 gradient of L on the global batch, and the mean of the ranks' returned values equals L.
 
+Per agent: `tcl_terms` also returns scale·ℓ_i of this rank's agents (detached), whose mean over any set of agents
+(e.g. one source dataset's: runtime/per_source.py) is that set's share of L; the negatives stay the whole batch.
+
 Computed in float32 with autocast off (runtime/precision.py: similarities / 0.07 and a logsumexp over every
 agent of the global batch want float32), whatever precision the heads ran in.
 """
@@ -31,7 +34,6 @@ from smartpretrain.train.runtime.precision import in_fp32
 from smartpretrain.train.ssl.defaults import DEFAULT_TAU
 
 
-@in_fp32
 def tcl_loss(online: torch.Tensor, momentum: torch.Tensor, tau: float = DEFAULT_TAU, *,
              intra: torch.Tensor | None = None, scale: float = 1.0) -> torch.Tensor:
     """Eq. 1 for this rank's agents: `online` [n, d] (z_i, with gradient), `momentum` [n, d] (z'_i, row i is the
@@ -40,6 +42,13 @@ def tcl_loss(online: torch.Tensor, momentum: torch.Tensor, tau: float = DEFAULT_
     `intra` [n, d]: the embeddings the intra-window negatives come from (row j = agent j's; default `online`,
     with gradient, as Eq. 1; the released code passes the momentum branch's window-t embeddings, used without
     gradient). `scale` multiplies the loss (the released code's 2τ)."""
+    return tcl_terms(online, momentum, tau, intra=intra, scale=scale)[0]
+
+
+@in_fp32
+def tcl_terms(online: torch.Tensor, momentum: torch.Tensor, tau: float = DEFAULT_TAU, *,
+              intra: torch.Tensor | None = None, scale: float = 1.0) -> tuple[torch.Tensor, torch.Tensor]:
+    """(`tcl_loss`'s value, scale·ℓ_i [n] of this rank's agents, detached): the per-agent terms the loss sums."""
     if online.shape != momentum.shape or online.dim() != 2:
         raise ValueError(f"online {tuple(online.shape)} and momentum {tuple(momentum.shape)} must be equal [n, d]")
     if intra is not None and intra.shape != online.shape:
@@ -50,8 +59,8 @@ def tcl_loss(online: torch.Tensor, momentum: torch.Tensor, tau: float = DEFAULT_
     k = F.normalize(momentum.detach().to(online.dtype), dim=-1)
     sizes = gather_sizes(q.shape[0], q.device)
     total = sum(sizes)
-    if total == 0:
-        return online.sum() * 0.0  # keeps the graph connected (DDP) when the whole batch has no training agent
+    if total == 0:  # the zero keeps the graph connected (DDP) when the whole batch has no training agent
+        return online.sum() * 0.0, online.new_zeros(0, dtype=torch.float32)
     if intra is None:
         intra_all = all_gather_with_grad(q, sizes)
     else:
@@ -67,4 +76,4 @@ def tcl_loss(online: torch.Tensor, momentum: torch.Tensor, tau: float = DEFAULT_
     inter = (q @ k_all.T) / tau  # all j, the positive included
     positive = inter[rows, own]
     per_agent = torch.logsumexp(torch.cat([intra_logits, inter], dim=1), dim=1) - positive
-    return per_agent.sum() * (world_size() / total * scale)
+    return per_agent.sum() * (world_size() / total * scale), per_agent.detach() * scale

@@ -51,11 +51,12 @@ from typing import cast
 import torch
 from smartpretrain.train.backbones.base import Backbone
 from smartpretrain.train.data.pair_batch import PairBatch
+from smartpretrain.train.runtime.per_source import source_terms
 from smartpretrain.train.ssl.defaults import DEFAULT_BASE_MOMENTUM, DEFAULT_LAMBDA, DEFAULT_TAU
 from smartpretrain.train.ssl.heads import GapEmbedding, ReconstructionDecoder, bn_mlp
 from smartpretrain.train.ssl.momentum import ema_update_, momentum_at
-from smartpretrain.train.ssl.tcl import tcl_loss
-from smartpretrain.train.ssl.trl import RECON_LOSSES, ReconLoss, trl_loss
+from smartpretrain.train.ssl.tcl import tcl_terms
+from smartpretrain.train.ssl.trl import RECON_LOSSES, ReconLoss, trl_terms
 from smartpretrain.train.ssl.variant import DEFAULT_SSL_VARIANT, ssl_variant
 from torch import nn
 
@@ -182,7 +183,8 @@ class SmartPretrain(nn.Module):
         return self.decoder(embedding, self.gap_embedding(gap_s.to(embedding.device)))
 
     def forward(self, batch: PairBatch) -> dict[str, torch.Tensor]:
-        """Losses of one batch: "loss" (with graph), "tcl", "trl" (detached; 0 when off), "num_agents".
+        """Losses of one batch: "loss" (with graph), "tcl", "trl" (detached; 0 when off), "num_agents", and per
+        source dataset of `batch.sources` the sums and counts of each loss's per-agent terms (runtime/per_source.py).
 
         Under DDP every value is this rank's share, scaled so that DDP's gradient average is the gradient of the
         global-batch loss; the mean over ranks of "loss"/"tcl"/"trl" is the global value.
@@ -190,6 +192,7 @@ class SmartPretrain(nn.Module):
         h = self._anchor_embeddings(batch)
         zero = h.new_zeros((), dtype=torch.float32)  # the losses are float32 under autocast too
         tcl, trl, loss = zero, zero, zero
+        per_agent: dict[str, torch.Tensor] = {}
         if self.use_tcl:
             assert self.projector is not None and self.predictor is not None and self.momentum_projector is not None
             z = self.predictor(self.projector(h))
@@ -200,14 +203,19 @@ class SmartPretrain(nn.Module):
                 if self.variant.intra_negatives == "momentum":
                     intra = self.momentum_backbone.ssl_embedding(batch.anchor)[batch.anchor_rows]
                     intra = self.momentum_projector(intra)
-            tcl = tcl_loss(z, k, self.tau, intra=intra, scale=2.0 * self.tau if self.variant.tcl_scale_2tau else 1.0)
+            scale = 2.0 * self.tau if self.variant.tcl_scale_2tau else 1.0
+            tcl, per_agent["tcl"] = tcl_terms(z, k, self.tau, intra=intra, scale=scale)
             loss = loss + tcl
         if self.use_trl:
             prediction = self._decode(h, batch.gap_s)
-            trl = trl_loss(prediction, batch.recon_target.to(prediction.device), self.recon_loss)
+            trl, per_agent["trl"] = trl_terms(prediction, batch.recon_target.to(prediction.device), self.recon_loss)
             loss = loss + self.lam * trl
+        per_agent["loss"] = per_agent.get("tcl", 0.0) + self.lam * per_agent.get("trl", 0.0)
+        by_source: dict[str, torch.Tensor] = {}
+        for name, values in per_agent.items():
+            by_source.update(source_terms(name, values, batch.source, len(batch.sources)))
         return {"loss": loss, "tcl": tcl.detach(), "trl": trl.detach(),
-                "num_agents": torch.tensor(batch.num_agents, device=h.device)}
+                "num_agents": torch.tensor(batch.num_agents, device=h.device), **by_source}
 
     @torch.no_grad()
     def reconstruct(self, batch: PairBatch) -> torch.Tensor:

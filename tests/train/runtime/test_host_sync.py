@@ -102,10 +102,13 @@ def count_syncs(run: callable) -> tuple[Counter, int]:
     return counter.calls, counter.steps
 
 
+LOGGING = ("runtime/loop.py:logged_scalars", "runtime/per_source.py:row")  # the reads of a metrics row
+
+
 def _own(calls: Counter) -> Counter:
     """Calls outside the backbones and outside the logging of a metrics row."""
     return Counter({k: v for k, v in calls.items()
-                    if not k[0].startswith("backbones/") and not k[0].startswith("runtime/loop.py:logged_scalars")})
+                    if not k[0].startswith("backbones/") and not k[0].startswith(LOGGING)})
 
 
 def test_tiny_pretraining_steps_read_nothing_back_but_the_logged_scalars(run_shards: Path, tmp_path: Path) -> None:
@@ -121,6 +124,8 @@ def test_tiny_pretraining_steps_read_nothing_back_but_the_logged_scalars(run_sha
         rows = list(csv.DictReader(f))
     assert [int(r["step"]) for r in rows] == [2, 4, 5]
     assert logged == 4 * len(rows)  # loss, tcl, trl, num_agents per row: only on the logging steps
+    per_source = sum(v for (site, _), v in calls.items() if site.endswith("per_source.py:row"))
+    assert per_source == len(rows)  # every source's sums and counts in one read per row
 
 
 @pytest.mark.parametrize("command", ["pretrain", "finetune"])
