@@ -39,6 +39,9 @@ when they are close, the input pipeline is the bottleneck (bench/pipeline_vs_ste
 Skips are reported, not hidden: counted by reason (and corrupt samples named: shard, key, reason) in the summary,
 as `skipped` / `skipped_corrupt` columns of metrics.csv (running totals over all ranks), and each corrupt sample
 as a warning line when the batch that skipped it arrives (the records travel from the workers in the batches).
+
+Each metrics row also holds every loss per source dataset (`tcl/<dataset>`, ...: runtime/per_source.py), summed
+on the device between rows and read, pooled over ranks, with the row.
 """
 
 from __future__ import annotations

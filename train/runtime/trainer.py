@@ -17,6 +17,7 @@ from typing import Any
 import torch
 from smartpretrain.schema.progress import progress_bar
 from smartpretrain.train.data.loader import BatchLoader, loader_settings
+from smartpretrain.train.data.sources import run_sources
 from smartpretrain.train.data.stream import ShardStream
 from smartpretrain.train.runtime.batches import CarryErrors, SkippingCollate, StepBatch
 from smartpretrain.train.runtime.launch import Launch, all_true, gather_objects, mean_over_ranks
@@ -25,6 +26,7 @@ from smartpretrain.train.runtime.metrics_sink import MetricsSink, run_sink
 from smartpretrain.train.runtime.objective import Objective
 from smartpretrain.train.runtime.observer import StepObserver
 from smartpretrain.train.runtime.optim import build_optimizer
+from smartpretrain.train.runtime.per_source import SourceTally
 from smartpretrain.train.runtime.precision import Precision, enable_tf32, resolve_precision
 from smartpretrain.train.runtime.run_folder import RunFolder, RunFolderError, load_checkpoint
 from smartpretrain.train.runtime.skips import SkipRecords
@@ -62,6 +64,7 @@ class Trainer:
         enable_tf32(layout.device)
         stream.yield_skips = True  # one item per stream position (loop.py's docstring)
         self.items = objective.items(stream)
+        self.per_source = SourceTally(run_sources(stream))  # tcl/<dataset>, ... (runtime/per_source.py)
         self.per_epoch, self.total_steps, self.warmup = schedule_length(stream, settings)
         self.optimizer, self.scheduler, self.decay = build_optimizer(
             [self.model], lr=settings.lr, weight_decay=settings.weight_decay, total_steps=self.total_steps,
@@ -227,6 +230,7 @@ class Trainer:
         self.decay.apply(self.steps_done)
         losses = train_step(self.objective, self.trained, batch, self.layout.device, self.precision, self.optimizer,
                             self.settings.grad_clip_norm)
+        self.per_source.add(losses)
         self.scheduler.step()
         extra = self.objective.after_step(self.steps_done + 1, self.total_steps)
         self.steps_done += 1
@@ -250,7 +254,9 @@ class Trainer:
         rate = (self.samples - self.samples_before) / max(1e-9, time.perf_counter() - self.started) * layout.world_size
         self.bar.set_postfix({**{k: f"{v:.3f}" for k, v in self.last.items() if k != "num_agents"},
                               "scen/s": f"{rate:.0f}"}, refresh=False)  # drawn by the next update
+        by_source = self.per_source.row(layout)
         self.sink.scalars(self.steps_done, {"epoch": self.epoch, **{k: round(v, 6) for k, v in self.last.items()},
+                                            **{k: round(v, 6) for k, v in by_source.items()},
                                             "lr": self.optimizer.param_groups[0]["lr"],
                                             "weight_decay": self.optimizer.param_groups[0]["weight_decay"], **extra,
                                             "scenarios_per_s": round(rate, 2), **skipped_now, **self.timing.row()})
