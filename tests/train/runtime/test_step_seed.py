@@ -38,7 +38,8 @@ register("tinydrop", DropoutTiny, {"tinydrop10": {"history_steps": 10, "embed_di
 
 def config(shards: Path, out: Path) -> PretrainConfig:
     return PretrainConfig(shards=[str(shards)], out=str(out), model="tinydrop10", epochs=1, batch_size=2, lr=1e-3,
-                          workers=0, checkpoint_every=100, log_every=1, device="cpu", seed=5, ssl_variant="paper")
+                          workers=0, checkpoint_every=100, log_every=1, device="cpu", seed=5,
+                          objective_options={"ssl_variant": "paper"})
 
 
 def losses(run: Path) -> list[str]:
