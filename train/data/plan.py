@@ -19,6 +19,14 @@ workers, or a resume, gives the same global order.
    r-th contiguous block (contiguous so each rank reads about 1/world_size of the shards). Every rank gets exactly
    `len(stream)` samples. If there are fewer samples than ranks, every rank gets one sample, wrapping around
    (the only case where a sample repeats within an epoch), so no rank is ever left without work.
+   Elastic resume. What an epoch has consumed so far is a set of positions of its global order (`done`, kept as
+   sorted [start, stop) intervals); a layout splits what is LEFT of the order, in global order, by the same
+   policy: rank r of M takes the r-th contiguous block of len(left) // M positions. With nothing done this is the
+   split above. Ranks that stopped after c_r samples each add their blocks' first c_r positions to `done`
+   (`consumed_intervals`), whatever their number, so a run resumed on another world size (or worker count)
+   continues the same global order: no position is taken twice in an epoch, and at the epoch's end at most M - 1
+   positions are left out, M being the world size of its last part (the tail of what was left; none when the
+   count divides). Resumed on the same world size, every rank's list is exactly its uninterrupted one's rest.
 4. Workers. Within a rank, the list is cut into chunks of `batch_size` and chunk j goes to DataLoader worker
    j % num_workers, which is exactly the order in which DataLoader hands out the workers' batches: with
    `DataLoader(stream, batch_size=stream.batch_size, num_workers=W)` the rank sees the same sample order for any W.
@@ -82,12 +90,48 @@ def epoch_order(groups: list[list[tuple[int, int]]], *, seed: int, epoch: int, s
     return shard_ids, member_ids
 
 
-def rank_positions(total: int, rank: int, world_size: int) -> np.ndarray:
-    """Positions in the global order that rank `rank` takes (the remainder policy of the module docstring)."""
-    if total == 0:
-        return np.zeros(0, np.int64)
-    per_rank = total // world_size if total >= world_size else 1
-    return (rank * per_rank + np.arange(per_rank, dtype=np.int64)) % total
+def rank_positions(total: int, rank: int, world_size: int, done: list[list[int]] | None = None) -> np.ndarray:
+    """Positions in the global order that rank `rank` takes, of those not `done` yet (the remainder policy of the
+    module docstring)."""
+    left = left_positions(total, done or [])
+    if len(left) == 0:
+        return left
+    if total < world_size:  # an epoch smaller than the world: one each, wrapping around
+        return left[[rank % len(left)]]
+    per_rank = len(left) // world_size
+    return left[rank * per_rank:(rank + 1) * per_rank]
+
+
+def left_positions(total: int, done: list[list[int]]) -> np.ndarray:
+    """Positions 0..total-1 of the global order that are in none of the [start, stop) intervals `done`."""
+    keep = np.ones(total, dtype=bool)
+    for start, stop in done:
+        keep[max(0, int(start)):min(total, int(stop))] = False
+    return np.flatnonzero(keep).astype(np.int64)
+
+
+def as_intervals(positions: np.ndarray) -> list[list[int]]:
+    """Positions (any order, repeats allowed) as sorted, disjoint, non-adjacent [start, stop) intervals."""
+    unique = np.unique(np.asarray(positions, dtype=np.int64))
+    if len(unique) == 0:
+        return []
+    breaks = np.flatnonzero(np.diff(unique) != 1) + 1
+    starts = np.concatenate([[0], breaks])
+    stops = np.concatenate([breaks, [len(unique)]])
+    return [[int(unique[a]), int(unique[b - 1]) + 1] for a, b in zip(starts.tolist(), stops.tolist())]
+
+
+def consumed_intervals(total: int, done: list[list[int]], consumed: list[int]) -> list[list[int]]:
+    """`done` plus what each rank of a layout (rank r stopped after `consumed[r]` samples of its list, the list
+    computed from `done`) took: the epoch's positions consumed so far, as intervals."""
+    world_size = len(consumed)
+    taken = [np.arange(a, b, dtype=np.int64) for a, b in done]
+    for rank, count in enumerate(consumed):
+        mine = rank_positions(total, rank, world_size, done)
+        if not 0 <= count <= len(mine):
+            raise ValueError(f"rank {rank} of {world_size} consumed {count} samples of its {len(mine)}")
+        taken.append(mine[:count])
+    return as_intervals(np.concatenate(taken) if taken else np.zeros(0, np.int64))
 
 
 def worker_positions(count: int, start: int, batch_size: int, worker: int, num_workers: int) -> np.ndarray:

@@ -5,10 +5,12 @@ worker, the shard order repeats every epoch and there is no mid-epoch resume. Th
 SAMPLE level from the manifests' counts alone, before any shard is read (order, weights, ranks, workers: plan.py),
 reads shards through schema's ShardSet (local paths and URLs alike, every read checked), and decodes them:
 
-1. Resume. `state_dict()` = (epoch, samples of the epoch this rank consumed); restoring it makes the next
-   iteration start at that position of the rank's list, so nothing repeats and nothing is skipped. With DataLoader
-   workers the stream object in the trainer cannot see what the workers yielded: pass the number of samples
-   taken, `state_dict(taken=n)`.
+1. Resume. `state_dict()` = (epoch, what the epoch had done when this layout began, samples of this rank's list
+   consumed); restoring it makes the next iteration start at that position of the rank's list, so nothing repeats
+   and nothing is skipped. With DataLoader workers the stream object in the trainer cannot see what the workers
+   yielded: pass the number of samples taken, `state_dict(taken=n)`. Elastic: `load_state_dict` given EVERY
+   rank's state of the saving run (a list, by rank) continues the same global order on any world size and any
+   number of workers (plan.py, "Elastic resume": no sample twice in an epoch, at most M - 1 left out at its end).
 2. Integrity. With `verify`, each shard's size is checked when it is read, and its bytes by sha256: member by
    member, when it is decoded, where the shard record lists `member_sha256` and the manifest vouches for that
    record (`index_sha256`, schema 1.1; each worker then hashes only what it decodes), else the whole shard when
@@ -27,13 +29,14 @@ A worker reads only the shards its positions need and keeps the last few (enough
 With `persistent_workers=True` DataLoader workers keep their copy of the stream across iterations; call
 `share_position()` before the workers start, and the epoch and start position that `set_epoch` and
 `load_state_dict` set in the trainer reach every worker when its next iteration begins (a two-integer shared
-memory cell, inherited or pickled at worker start).
+memory block, inherited or pickled at worker start).
 """
 
 from __future__ import annotations
 
 import math
 import multiprocessing
+import os
 from collections import OrderedDict
 from collections.abc import Callable, Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -48,8 +51,16 @@ from smartpretrain.schema.scenario import Scenario
 from smartpretrain.schema.shardfile import ShardError
 from smartpretrain.schema.shardset import LoadedShard, ShardSet
 from smartpretrain.schema.versioning import SchemaVersionError
-from smartpretrain.train.data.plan import epoch_order, largest_remainder, rank_positions, worker_positions
+from smartpretrain.train.data.plan import (
+    consumed_intervals,
+    epoch_order,
+    largest_remainder,
+    rank_positions,
+    worker_positions,
+)
 from torch.utils.data import IterableDataset, get_worker_info
+
+SHARED_INTERVALS = 4096  # done intervals persistent workers can follow (each elastic resume adds <= its ranks)
 
 
 @dataclass(frozen=True)
@@ -65,7 +76,8 @@ class SkippedSample:
 class ShardStream(IterableDataset):
     """Scenarios from all `sources` (folders, manifests, folders above manifests, URLs), mixed and DDP-split.
 
-    `rank`/`world_size` default to torch.distributed's when it is initialised, else 0/1. `batch_size` must match
+    `rank`/`world_size` default to torch.distributed's when it is initialised (when the stream is made or first
+    asked), else the launcher's RANK / WORLD_SIZE, else 0/1. `batch_size` must match
     the DataLoader's for the worker order to equal the rank order (it does not affect which samples a rank gets).
     """
 
@@ -100,8 +112,10 @@ class ShardStream(IterableDataset):
         self.seed, self.shuffle_buffer, self.batch_size = int(seed), int(shuffle_buffer), int(batch_size)
         self.skip_corrupt, self.verify, self.yield_skips = skip_corrupt, verify, yield_skips
         self._rank, self._world_size = rank, world_size
+        self._layout()  # pin torch.distributed's layout now, while this process can see it
         self.epoch, self._start, self._taken = 0, 0, 0
-        self._shared_position: Any = None  # (epoch, start) for persistent workers (share_position)
+        self._done: list[list[int]] = []  # positions of the epoch's order done before this layout (plan.py)
+        self._shared_position: Any = None  # (epoch, start, done) for persistent workers (share_position)
         self.skipped = 0
         self._shard_errors: dict[int, str] = {}  # why a shard skipped by `skip_corrupt` could not be used
         self.total = sum(c for g in self.groups for _, c in g)
@@ -113,17 +127,25 @@ class ShardStream(IterableDataset):
     # -- distributed layout -------------------------------------------------------------------------------
     @property
     def rank(self) -> int:
-        if self._rank is not None:
-            return self._rank
-        dist = torch.distributed
-        return dist.get_rank() if dist.is_available() and dist.is_initialized() else 0
+        return self._layout()[0]
 
     @property
     def world_size(self) -> int:
-        if self._world_size is not None:
-            return self._world_size
-        dist = torch.distributed
-        return dist.get_world_size() if dist.is_available() and dist.is_initialized() else 1
+        return self._layout()[1]
+
+    def _layout(self) -> tuple[int, int]:
+        """(rank, world size): given; else torch.distributed's, pinned the first time it is seen (DataLoader workers
+        do not see the process group: a stream read there as rank 0 of 1 gave every rank the same samples); else
+        the launcher's RANK / WORLD_SIZE; else 0 / 1."""
+        if self._rank is None or self._world_size is None:
+            dist = torch.distributed
+            if dist.is_available() and dist.is_initialized():
+                self._rank = dist.get_rank() if self._rank is None else self._rank
+                self._world_size = dist.get_world_size() if self._world_size is None else self._world_size
+            else:
+                return (int(os.environ.get("RANK", 0)) if self._rank is None else self._rank,
+                        int(os.environ.get("WORLD_SIZE", 1)) if self._world_size is None else self._world_size)
+        return self._rank, self._world_size
 
     def __len__(self) -> int:
         """Samples per rank per epoch (the same on every rank; the epoch length does not change with weights)."""
@@ -131,47 +153,96 @@ class ShardStream(IterableDataset):
 
     # -- epochs and resume --------------------------------------------------------------------------------
     def share_position(self) -> None:
-        """Keep (epoch, start) in shared memory from now on, so that persistent DataLoader workers (which keep
+        """Keep (epoch, start, done) in shared memory from now on, so that persistent DataLoader workers (which keep
         their copy of this stream) follow `set_epoch` and `load_state_dict`. Call before the workers start."""
         if self._shared_position is None:
-            self._shared_position = multiprocessing.RawArray("q", 2)
+            self._shared_position = multiprocessing.RawArray("q", 3 + 2 * SHARED_INTERVALS)
         self._publish()
 
     def _publish(self) -> None:
-        if self._shared_position is not None:
-            self._shared_position[0], self._shared_position[1] = self.epoch, self._start
+        cell = self._shared_position
+        if cell is None:
+            return
+        if len(self._done) > SHARED_INTERVALS:
+            raise ValueError(f"a resumed state of {len(self._done)} done intervals; persistent workers can follow "
+                             f"at most {SHARED_INTERVALS}: load it before share_position()")
+        flat = [x for interval in self._done for x in interval]
+        cell[0], cell[1], cell[2] = self.epoch, self._start, len(self._done)
+        cell[3:3 + len(flat)] = flat
+
+    def _follow_shared(self) -> None:
+        cell = self._shared_position
+        self.epoch, self._start, count = int(cell[0]), int(cell[1]), int(cell[2])
+        flat = list(cell[3:3 + 2 * count])
+        self._done = [[flat[i], flat[i + 1]] for i in range(0, len(flat), 2)]
 
     def set_epoch(self, epoch: int) -> None:
         """Start epoch `epoch` from its beginning, unless it is the epoch a restored state is in the middle of."""
         if int(epoch) != self.epoch:
-            self.epoch, self._start = int(epoch), 0
+            self.epoch, self._start, self._done = int(epoch), 0, []
         self._taken = 0
         self._publish()
 
     @property
     def start(self) -> int:
-        """Position in this rank's list where the current epoch's iteration begins (> 0 only after a resume)."""
-        return self._start
+        """Samples of the current epoch done before this iteration began, this rank's own and, after an elastic
+        resume, every saving rank's (> 0 only after a resume)."""
+        return self._start + sum(b - a for a, b in self._done)
 
     def state_dict(self, taken: int | None = None) -> dict:
-        """(epoch, samples of this epoch consumed by this rank). `taken`: samples the trainer took since this
-        iteration began (needed with DataLoader workers; without workers the stream counts them itself)."""
+        """(epoch, samples of this rank's list consumed, what the epoch had done before this layout). `taken`:
+        samples the trainer took since this iteration began (needed with DataLoader workers; without workers the
+        stream counts them itself)."""
         consumed = self._start + (self._taken if taken is None else int(taken))
-        return {"epoch": self.epoch, "consumed": consumed, "seed": self.seed, "world_size": self.world_size}
+        return {"epoch": self.epoch, "consumed": consumed, "seed": self.seed, "world_size": self.world_size,
+                "rank": self.rank, "done": [list(interval) for interval in self._done]}
 
-    def load_state_dict(self, state: dict) -> None:
-        if state.get("world_size", self.world_size) != self.world_size or state.get("seed", self.seed) != self.seed:
-            raise ValueError(f"state was saved with seed {state.get('seed')} and world size {state.get('world_size')}"
-                             f", this stream has seed {self.seed} and world size {self.world_size}")
-        self.epoch, self._start, self._taken = int(state["epoch"]), int(state["consumed"]), 0
+    def load_state_dict(self, state: dict | list[dict]) -> None:
+        """Continue from `state`: this rank's own state (same world size), or every rank's state of the saving
+        run, by rank (any world size and worker count: plan.py, "Elastic resume")."""
+        if isinstance(state, dict):
+            if state.get("world_size", self.world_size) != self.world_size:
+                raise ValueError(f"state was saved by rank {state.get('rank', '?')} of {state['world_size']}, this "
+                                 f"stream has world size {self.world_size}: pass every rank's state (a list) to "
+                                 f"resume on another world size")
+            self._check_seed(state)
+            self.epoch, self._start, self._taken = int(state["epoch"]), int(state["consumed"]), 0
+            self._done = [list(map(int, i)) for i in state.get("done", [])]
+        else:
+            self.epoch, self._done = self._merged(list(state))
+            self._start = self._taken = 0
         self._publish()
+
+    def _check_seed(self, state: dict) -> None:
+        if state.get("seed", self.seed) != self.seed:
+            raise ValueError(f"state was saved with seed {state.get('seed')}, this stream has seed {self.seed}")
+
+    def _merged(self, states: list[dict]) -> tuple[int, list[list[int]]]:
+        """(epoch, positions done) of the saving run's ranks together (states[r]: rank r's)."""
+        if not states:
+            raise ValueError("no rank states to resume from")
+        first = states[0]
+        for rank, state in enumerate(states):
+            self._check_seed(state)
+            if state.get("world_size", len(states)) != len(states) or state.get("rank", rank) != rank:
+                raise ValueError(f"state {rank} of {len(states)} says rank {state.get('rank')} of "
+                                 f"{state.get('world_size')}: pass every rank's state, in rank order")
+            if state["epoch"] != first["epoch"] or state.get("done", []) != first.get("done", []):
+                raise ValueError(f"rank {rank}'s state is at epoch {state['epoch']}, rank 0's at {first['epoch']}"
+                                 f" (or their layouts began at different points): not one run's states")
+        epoch = int(first["epoch"])
+        shard_ids, _ = epoch_order(self.groups, seed=self.seed, epoch=epoch, shuffle_buffer=self.shuffle_buffer,
+                                   weights=self.weights)
+        done = consumed_intervals(len(shard_ids), [list(map(int, i)) for i in first.get("done", [])],
+                                  [int(s["consumed"]) for s in states])
+        return epoch, done
 
     # -- reading ------------------------------------------------------------------------------------------
     def positions(self, worker: int = 0, num_workers: int = 1) -> tuple[np.ndarray, np.ndarray]:
         """(shard ids, member indexes) this (rank, worker) yields in the current epoch from the current start."""
         shard_ids, member_ids = epoch_order(self.groups, seed=self.seed, epoch=self.epoch,
                                             shuffle_buffer=self.shuffle_buffer, weights=self.weights)
-        mine = rank_positions(len(shard_ids), self.rank, self.world_size)
+        mine = rank_positions(len(shard_ids), self.rank, self.world_size, self._done)
         mine = mine[worker_positions(len(mine), self._start, self.batch_size, worker, num_workers)]
         return shard_ids[mine], member_ids[mine]
 
@@ -182,8 +253,8 @@ class ShardStream(IterableDataset):
         return self.sets[set_index].members(shard, data)[member][0]
 
     def __iter__(self) -> Iterator[Scenario | SkippedSample]:
-        if self._shared_position is not None:  # a persistent worker's copy: take the trainer's epoch and start
-            self.epoch, self._start = int(self._shared_position[0]), int(self._shared_position[1])
+        if self._shared_position is not None:  # a persistent worker's copy: take the trainer's position
+            self._follow_shared()
         info = get_worker_info()
         worker, num_workers = (info.id, info.num_workers) if info is not None else (0, 1)
         shard_ids, member_ids = self.positions(worker, num_workers)

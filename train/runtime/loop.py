@@ -11,7 +11,11 @@ to train on, whether to go on and whether a rank hit a data error, so they skip 
 stay on the same batch index and stop together.
 
 Exact resume. A checkpoint holds the weights (EMA included), optimizer, scheduler, and EVERY rank's stream
-position and sample count (gathered to rank 0; each rank restores its own), plus the skip records so far. The
+position and sample count (gathered to rank 0; each rank restores its own), plus the skip records so far.
+Resumed on another world size, every rank restores the saving ranks' positions together (stream.py: the same
+global order goes on, no scenario twice in the epoch) and the run keeps its step schedule (total and warm-up
+steps, so the learning-rate schedule goes on unbroken; a step then takes world_size x batch_size scenarios, so
+the epochs the run covers by its last step scale with the world size). The
 random numbers are not carried as a saved generator state: that was one draw off mid-epoch, because DataLoader
 draws a base seed from torch's global generator whenever an iterator is made, and a resumed run makes its
 iterator after restoring the state (so the resumed step 3 of a HiVT run, dropout on, differed from the
@@ -308,27 +312,33 @@ def run_loop(objective: Objective, stream: ShardStream, settings: LoopSettings, 
     enable_tf32(layout.device)
     stream.yield_skips = True  # one item per stream position (module docstring)
     items = objective.items(stream)
+    restart = resume is not None and _resume_point(resume, say) is None
+    if restart:
+        resume = None
+    state = load_checkpoint(resume, warn=warn) if resume is not None else None
+    ranks = None if state is None else state.get("ranks")
+    elastic = ranks is not None and len(ranks) != layout.world_size
     per_epoch, total_steps, warmup = schedule_length(stream, settings)
+    if elastic:  # the run's step schedule, kept (module docstring)
+        planned = state.get("schedule") or run.read_config()
+        total_steps, warmup = int(planned["total_steps"]), int(planned["warmup_steps"])
     optimizer, scheduler, decay = build_optimizer(
         [model], lr=settings.lr, weight_decay=settings.weight_decay, total_steps=total_steps, warmup_steps=warmup,
         warmup_start_lr=settings.warmup_start_lr, final_lr=settings.final_lr,
         final_weight_decay=settings.final_weight_decay, fused=layout.device.type == "cuda")
     step, epoch, samples_before = 0, 0, 0
     restored: dict[str, Any] = {}
-    restart = resume is not None and _resume_point(resume, say) is None
-    if restart:
-        resume = None
-    if resume is not None:
-        state = load_checkpoint(resume, warn=warn)
+    if state is not None:
         model.load_state_dict(state["model"])
         optimizer.load_state_dict(state["optimizer"])
         scheduler.load_state_dict(state["scheduler"])
         precision.load_state_dict(state.get("grad_scaler", {}))
-        ranks = state.get("ranks")
-        if ranks is not None and len(ranks) != layout.world_size:
-            raise RunFolderError(f"{resume}: saved by {len(ranks)} ranks, this run has {layout.world_size}")
-        own = ranks[layout.rank] if ranks is not None else {"stream": state["stream"], "samples": state["samples"]}
-        stream.load_state_dict(own["stream"])
+        if elastic:  # every saving rank's position together; the per-rank count restarts from their mean
+            stream.load_state_dict([r["stream"] for r in ranks])
+            own = {"stream": ranks[0]["stream"], "samples": sum(int(r["samples"]) for r in ranks) // layout.world_size}
+        else:
+            own = ranks[layout.rank] if ranks is not None else {"stream": state["stream"], "samples": state["samples"]}
+            stream.load_state_dict(own["stream"])
         step, epoch, samples_before = int(state["step"]), int(own["stream"]["epoch"]), int(own["samples"])
         restored = state if layout.is_main else {}
         if layout.is_main:
@@ -377,7 +387,8 @@ def run_loop(objective: Objective, stream: ShardStream, settings: LoopSettings, 
             run.save_checkpoint({
                 "model": model.state_dict(), "optimizer": optimizer.state_dict(),
                 "scheduler": scheduler.state_dict(), "grad_scaler": precision.state_dict(), "stream": own["stream"],
-                "samples": samples, "ranks": ranks, **records, **(checkpoint_extra or {})}, step)
+                "samples": samples, "ranks": ranks, "schedule": {"total_steps": total_steps, "warmup_steps": warmup},
+                **records, **(checkpoint_extra or {})}, step)
 
     last: dict[str, float] = {}
     unlogged: dict[str, torch.Tensor] | None = None  # losses of the last step when it logged no row
