@@ -203,7 +203,7 @@ class ShardSet:
         entry = self.entries[shard]
         where = self.location(shard)
         try:
-            data = self.storage.read(where, mapped=not whole_sha256)
+            data = self.storage.read(where, mapped=not (verify and whole_sha256))  # map what is not hashed whole
         except RemoteError as exc:
             raise ShardError(f"{where}: {exc}") from exc
         except FileNotFoundError as exc:

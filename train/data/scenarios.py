@@ -19,15 +19,18 @@ from __future__ import annotations
 import os
 from collections import OrderedDict
 from collections.abc import Callable, Iterator
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 from smartpretrain.schema.codec import DecodeError, decode
+from smartpretrain.schema.distinct_sets import resolve_distinct
 from smartpretrain.schema.mixing import warn_if_mixed
 from smartpretrain.schema.scenario import Scenario
 from smartpretrain.schema.shardfile import ShardError
-from smartpretrain.schema.shardset import LoadedShard, ShardSet
+from smartpretrain.schema.shardset import LoadedShard
+from smartpretrain.schema.storage.cache import ShardCache, cached
 from smartpretrain.schema.versioning import SchemaVersionError
 from smartpretrain.train.data.sample_split import consumer_positions
 from torch.utils.data import IterableDataset, get_worker_info
@@ -50,17 +53,21 @@ class ScenarioDataset(IterableDataset):
     `shuffle`: a seeded order per epoch (`set_epoch`): shards permuted, then each consumer's block permuted within
     windows of `shuffle_buffer` samples. `skip_corrupt`: a sample or shard that fails its check or does not decode
     is skipped and counted in `skipped` (per process) instead of raising ShardError. `transform` maps each
-    Scenario before it is yielded (in the worker).
+    Scenario before it is yielded (in the worker). `cache_dir` / `cache_limit` (bytes, or "20GB"): keep remote
+    shards on local disk, shared by the machine's processes (schema/storage/cache.py); each is then fetched whole
+    once instead of by range reads.
     """
 
     def __init__(self, sources: str | list[str], *, shuffle: bool = False, seed: int = 0, shuffle_buffer: int = 256,
                  rank: int | None = None, world_size: int | None = None, verify: bool = True,
-                 skip_corrupt: bool = False, transform: Callable[[Scenario], Any] | None = None) -> None:
+                 skip_corrupt: bool = False, transform: Callable[[Scenario], Any] | None = None,
+                 cache_dir: str | Path | None = None, cache_limit: int | str | None = None) -> None:
         super().__init__()
         sources = [sources] if isinstance(sources, str) else list(sources)
         if not sources:
             raise ValueError("ScenarioDataset needs at least one shard set")
-        self.sets = [shard_set for source in sources for shard_set in ShardSet.resolve(source)]
+        cache = ShardCache(cache_dir, cache_limit) if cache_dir is not None else None
+        self.sets = [cached(shard_set, cache) for found in resolve_distinct(sources) for shard_set in found]
         warn_if_mixed(self.sets)
         self._shards = [(s, i) for s, shard_set in enumerate(self.sets) for i in range(len(shard_set.entries))]
         self.counts = [self.sets[s].counts[i] for s, i in self._shards]

@@ -41,15 +41,18 @@ from collections import OrderedDict
 from collections.abc import Callable, Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 from smartpretrain.schema.codec import DecodeError, decode
+from smartpretrain.schema.distinct_sets import resolve_distinct
 from smartpretrain.schema.mixing import warn_if_mixed
 from smartpretrain.schema.scenario import Scenario
 from smartpretrain.schema.shardfile import ShardError
 from smartpretrain.schema.shardset import LoadedShard, ShardSet
+from smartpretrain.schema.storage.cache import ShardCache, cached
 from smartpretrain.schema.versioning import SchemaVersionError
 from smartpretrain.train.data.plan import (
     consumed_intervals,
@@ -79,12 +82,15 @@ class ShardStream(IterableDataset):
     `rank`/`world_size` default to torch.distributed's when it is initialised (when the stream is made or first
     asked), else the launcher's RANK / WORLD_SIZE, else 0/1. `batch_size` must match
     the DataLoader's for the worker order to equal the rank order (it does not affect which samples a rank gets).
+    `cache_dir` / `cache_limit` (bytes, or "20GB"): keep the shards of remote sets on local disk, shared by the
+    ranks and workers of the machine, least recently used evicted over the limit (schema/storage/cache.py).
     """
 
     def __init__(self, sources: list[str], *, weights: list[float] | None = None, seed: int = 0,
                  shuffle_buffer: int = 64, skip_corrupt: bool = False, rank: int | None = None,
                  world_size: int | None = None, verify: bool = True, batch_size: int = 1,
-                 yield_skips: bool = False) -> None:
+                 yield_skips: bool = False, cache_dir: str | Path | None = None,
+                 cache_limit: int | str | None = None) -> None:
         super().__init__()
         if isinstance(sources, str):
             sources = [sources]
@@ -94,16 +100,17 @@ class ShardStream(IterableDataset):
             raise ValueError(f"{len(weights)} weights for {len(sources)} sources (one weight per source)")
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+        cache = ShardCache(cache_dir, cache_limit) if cache_dir is not None else None
         self.sets: list[ShardSet] = []
         self.groups: list[list[tuple[int, int]]] = []
         self._shard_of: list[tuple[int, int]] = []  # global shard id -> (set index, shard index in its set)
-        for source in sources:
+        for found in resolve_distinct(sources):  # the same set named twice is refused, naming both sources
             group = []
-            for shard_set in ShardSet.resolve(source):
+            for shard_set in found:
                 for i, count in enumerate(shard_set.counts):
                     group.append((len(self._shard_of), count))
                     self._shard_of.append((len(self.sets), i))
-                self.sets.append(shard_set)
+                self.sets.append(cached(shard_set, cache))
             self.groups.append(group)
         warn_if_mixed(self.sets)  # once per stream, naming the sets (not per worker: workers copy the stream)
         self.weights = None if weights is None else [float(w) for w in weights]

@@ -49,6 +49,8 @@ class RunConfig:
     workers: int = 2
     shuffle_buffer: int = 64
     skip_corrupt: bool = False
+    cache_dir: str | None = None  # keep remote shards on local disk here (schema/storage/cache.py)
+    cache_limit: str | None = None  # the cache's size limit, e.g. "20GB" (None: no limit)
     checkpoint_every: int = 500
     log_every: int = 10
     device: str = "auto"

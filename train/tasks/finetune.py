@@ -107,7 +107,8 @@ def finetune(config: FinetuneConfig, *, resume: str | Path | None = None, stop_a
                 print(f"init from {config.init}: {len(report.loaded)} tensors loaded, {len(report.missing)} missing "
                       f"(trained fresh), {len(report.unexpected)} unexpected")
         stream = ShardStream(config.shards, seed=config.seed, shuffle_buffer=config.shuffle_buffer,
-                             skip_corrupt=config.skip_corrupt, batch_size=config.batch_size)
+                             skip_corrupt=config.skip_corrupt, batch_size=config.batch_size,
+                             cache_dir=config.cache_dir, cache_limit=config.cache_limit)
         stored = {**dataclasses.asdict(config), "history_steps": backbone.history_steps,
                   "future_steps": backbone.future_steps}
         if report is not None:

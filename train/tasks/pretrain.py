@@ -69,7 +69,8 @@ def pretrain(config: PretrainConfig, *, resume: str | Path | None = None, stop_a
         model = config.trained_module(backbone)
         stream = ShardStream(config.shards, weights=config.weights, seed=config.seed,
                              shuffle_buffer=config.shuffle_buffer, skip_corrupt=config.skip_corrupt,
-                             batch_size=config.batch_size)
+                             batch_size=config.batch_size,
+                             cache_dir=config.cache_dir, cache_limit=config.cache_limit)
         stored = {**dataclasses.asdict(config), "history_steps": backbone.history_steps}
         summary = run_loop(config.plug_in(model), stream, config.settings(), RunFolder(config.out), layout,
                            config=stored, resume=resume, stop_after_steps=stop_after_steps, progress=progress,

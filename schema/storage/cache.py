@@ -1,0 +1,292 @@
+"""A local, size-limited cache of remote shard-set files, shared by every process of one machine.
+
+Training from http(s)/s3/gs for many epochs read every shard from the server again each epoch. `ShardCache` keeps
+the files on local disk, content-addressed by the sha256 the manifest gives (so a changed shard is a new entry,
+never a stale hit, and the same shard reached by two URLs is one entry), and `CachedStorage` puts it in front of
+any backend's reads without changing them: a shard or record read is answered from the cache, fetched once when
+missing. What it guarantees:
+
+- Verified: a file enters the cache only when its size and sha256 match the manifest's (records: the manifest's
+  `index_sha256`); the reader still checks what it decodes, as for a local file.
+- Atomic: written under a temp name, fsynced, renamed; a crash leaves a temp file that the next eviction removes,
+  never an entry that looks complete.
+- Shared: each entry has a lock file (`flock`). A fetch holds it exclusively, so ranks and DataLoader workers of one
+  machine that want the same shard fetch it once: the others wait and then read the copy. A reader holds it shared
+  for as long as it uses the file (a memory map lives as long as the map), so eviction never removes a file in use.
+- Bounded: after each insertion, least-recently-used entries (a hit refreshes the file's mtime) are removed until
+  the cache is within `limit` bytes; files in use are skipped, so the cache exceeds the limit by at most them.
+
+Where `fcntl` is missing (not POSIX) the cache works without locks: the rename still keeps every entry whole.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import hashlib
+import mmap
+import os
+import re
+import uuid
+import weakref
+from collections.abc import Callable
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+from smartpretrain.schema.storage.base import RemoteError, Storage
+
+if TYPE_CHECKING:
+    from smartpretrain.schema.shardset import ShardSet
+
+try:
+    import fcntl
+except ImportError:  # pragma: no cover - not POSIX
+    fcntl = None  # type: ignore[assignment]
+
+_UNITS = {"": 1, "b": 1, "k": 10**3, "kb": 10**3, "m": 10**6, "mb": 10**6, "g": 10**9, "gb": 10**9, "t": 10**12,
+          "tb": 10**12, "kib": 2**10, "mib": 2**20, "gib": 2**30, "tib": 2**40}
+_SIZE = re.compile(r"^\s*(\d+(?:\.\d+)?)\s*([a-z]*)\s*$")
+_SHA256 = re.compile(r"^[0-9a-f]{64}$")
+
+
+class CacheError(RemoteError):
+    """A fetched file does not match the manifest (it is not cached), or the cache folder cannot be used."""
+
+
+def parse_size(size: int | str | None) -> int | None:
+    """Bytes from `20GB`, `512MiB`, `1.5T`, `300000` (decimal units; KiB/MiB/GiB/TiB binary); None stays None."""
+    if size is None or isinstance(size, int):
+        return size
+    match = _SIZE.match(str(size).lower())
+    if not match or match.group(2) not in _UNITS:
+        raise ValueError(f"cache limit {size!r}: not a size (e.g. 20GB, 512MiB, 300000)")
+    return int(float(match.group(1)) * _UNITS[match.group(2)])
+
+
+class Lease:
+    """A cached file open for reading, its entry's lock held shared until `close` (eviction skips it)."""
+
+    def __init__(self, path: Path, data_fd: int, lock_fd: int | None) -> None:
+        self.path, self._data_fd, self._lock_fd = path, data_fd, lock_fd
+
+    def size(self) -> int:
+        return os.fstat(self._data_fd).st_size
+
+    def read(self, mapped: bool = False) -> bytes | mmap.mmap:
+        """The whole file: a read-only memory map (the lease then ends with the map) or bytes (it ends now)."""
+        size = self.size()
+        if mapped and size > 0:
+            data = mmap.mmap(self._data_fd, 0, access=mmap.ACCESS_READ)
+            weakref.finalize(data, self.close)
+            return data
+        try:
+            return os.pread(self._data_fd, size, 0)
+        finally:
+            self.close()
+
+    def read_range(self, offset: int, size: int) -> bytes:
+        try:
+            return os.pread(self._data_fd, size, offset)
+        finally:
+            self.close()
+
+    def close(self) -> None:
+        for fd in (self._data_fd, self._lock_fd):
+            if fd is not None and fd >= 0:
+                with contextlib.suppress(OSError):
+                    os.close(fd)
+        self._data_fd = self._lock_fd = -1
+
+
+class ShardCache:
+    """Files of remote shard sets on local disk under `folder`, at most `limit` bytes (None: no limit)."""
+
+    def __init__(self, folder: str | Path, limit: int | str | None = None) -> None:
+        self.folder = Path(folder)
+        self.limit = parse_size(limit)
+        if self.limit is not None and self.limit < 0:
+            raise ValueError(f"cache limit {limit!r} is negative")
+        try:
+            (self.folder / "objects").mkdir(parents=True, exist_ok=True)
+            (self.folder / "locks").mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise CacheError(f"cache folder {self.folder}: {exc.strerror or exc}") from exc
+        if not os.access(self.folder / "objects", os.W_OK):
+            raise CacheError(f"cache folder {self.folder}: not writable")
+
+    def path(self, sha256: str) -> Path:
+        return self.folder / "objects" / sha256[:2] / sha256
+
+    def get(self, location: str, sha256: str, size: int | None, fetch: Callable[[], bytes]) -> Lease:
+        """The cached copy of the file at `location` (its manifest sha256 and size), fetched with `fetch()` and
+        checked first when it is not cached yet; one fetch per machine however many processes ask at once."""
+        if not _SHA256.match(sha256):
+            raise CacheError(f"{location}: {sha256!r} is not a sha256; it cannot be cached")
+        path = self.path(sha256)
+        lock = self._lock(sha256)
+        try:
+            while True:
+                _flock(lock, "shared")
+                data_fd = _open_if_whole(path, size)
+                if data_fd is not None:
+                    with contextlib.suppress(OSError):
+                        os.utime(path)  # a hit: the most recently used entry
+                    return Lease(path, data_fd, lock)
+                _flock(lock, "exclusive")  # one fetcher per entry; the others wait here, then find it
+                found = _open_if_whole(path, size)
+                if found is not None:  # fetched by another process meanwhile
+                    os.close(found)
+                    continue
+                self._insert(location, path, sha256, size, fetch)
+                self.evict(keep=sha256)
+        except BaseException:
+            if lock is not None:
+                os.close(lock)
+            raise
+
+    def _insert(self, location: str, path: Path, sha256: str, size: int | None, fetch: Callable[[], bytes]) -> None:
+        data = fetch()
+        if size is not None and len(data) != size:
+            raise CacheError(f"{location}: {len(data)} bytes, manifest says {size} (not cached)")
+        digest = hashlib.sha256(data).hexdigest()
+        if digest != sha256:
+            raise CacheError(f"{location}: sha256 {digest} does not match the manifest's {sha256} (not cached)")
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}")
+        try:
+            with open(tmp, "wb") as f:
+                f.write(data)
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(tmp, path)
+        except OSError as exc:
+            raise CacheError(f"{location}: cannot write the cache copy {path}: {exc.strerror or exc}") from exc
+        finally:
+            with contextlib.suppress(FileNotFoundError):
+                tmp.unlink()
+
+    def entries(self) -> list[tuple[float, int, Path]]:
+        """(last use, bytes, path) of every cached file."""
+        found = []
+        for path in (self.folder / "objects").glob("*/*"):
+            if path.name.startswith("."):
+                continue
+            with contextlib.suppress(FileNotFoundError):
+                stat = path.stat()
+                found.append((stat.st_mtime, stat.st_size, path))
+        return found
+
+    def size(self) -> int:
+        return sum(size for _, size, _ in self.entries())
+
+    def evict(self, keep: str | None = None) -> None:
+        """Remove least-recently-used entries not in use until within the limit, and temp files of dead fetches;
+        `keep`: the entry just inserted, whose lock the caller holds."""
+        for tmp in (self.folder / "objects").glob("*/.*.tmp-*"):
+            owner = tmp.name[1:].split(".tmp-")[0]
+            if owner == keep:  # its lock is ours (held exclusively): no one else is writing it
+                with contextlib.suppress(FileNotFoundError):
+                    tmp.unlink()
+            else:
+                self._remove_unless_locked(tmp, owner)
+        if self.limit is None:
+            return
+        entries = sorted(self.entries())
+        total = sum(size for _, size, _ in entries)
+        for _, size, path in entries:
+            if total <= self.limit:
+                break
+            if path.name != keep and self._remove_unless_locked(path, path.name):
+                total -= size
+
+    def _remove_unless_locked(self, path: Path, sha256: str) -> bool:
+        lock = self._lock(sha256)
+        try:
+            if lock is not None:
+                try:
+                    fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                except BlockingIOError:
+                    return False  # in use, or being fetched
+            with contextlib.suppress(FileNotFoundError):
+                path.unlink()
+            return True
+        finally:
+            if lock is not None:
+                os.close(lock)
+
+    def _lock(self, sha256: str) -> int | None:
+        if fcntl is None:
+            return None
+        return os.open(self.folder / "locks" / f"{sha256}.lock", os.O_RDWR | os.O_CREAT, 0o644)
+
+
+def _flock(fd: int | None, mode: str) -> None:
+    if fd is not None:
+        fcntl.flock(fd, fcntl.LOCK_SH if mode == "shared" else fcntl.LOCK_EX)
+
+
+def _open_if_whole(path: Path, size: int | None) -> int | None:
+    """A read descriptor of the cached file when it is there with the expected size (else None)."""
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except FileNotFoundError:
+        return None
+    if size is not None and os.fstat(fd).st_size != size:
+        os.close(fd)
+        return None
+    return fd
+
+
+class CachedStorage(Storage):
+    """`inner`'s reads, with the files listed in `files` (location -> (sha256, size or None)) answered from
+    `cache`; everything else (manifests, indexes, listings) goes to `inner` unchanged."""
+
+    def __init__(self, inner: Storage, cache: ShardCache, files: dict[str, tuple[str, int | None]]) -> None:
+        self.inner, self.cache, self.files = inner, cache, files
+
+    def _lease(self, location: str) -> Lease | None:
+        known = self.files.get(location)
+        if known is None:
+            return None
+        return self.cache.get(location, known[0], known[1], lambda: bytes(self.inner.read(location)))
+
+    def read(self, location: str, *, mapped: bool = False) -> bytes | mmap.mmap:
+        lease = self._lease(location)
+        return self.inner.read(location, mapped=mapped) if lease is None else lease.read(mapped)
+
+    def read_range(self, location: str, offset: int, size: int) -> bytes:
+        lease = self._lease(location)
+        return self.inner.read_range(location, offset, size) if lease is None else lease.read_range(offset, size)
+
+    def find_manifests(self, spec: str) -> list[str]:
+        return self.inner.find_manifests(spec)
+
+    def join(self, folder: str, relative: str) -> str:
+        return self.inner.join(folder, relative)
+
+    def folder(self, location: str) -> str:
+        return self.inner.folder(location)
+
+    def read_index(self, spec: str) -> tuple[str, bytes] | None:
+        return self.inner.read_index(spec)
+
+    def list_names(self, folder: str, suffix: str) -> list[str] | None:
+        return self.inner.list_names(folder, suffix)
+
+    def load_manifest(self, location: str) -> dict:
+        return self.inner.load_manifest(location)
+
+
+def cached(shard_set: ShardSet, cache: ShardCache | None) -> ShardSet:
+    """`shard_set` reading its shards and shard records through `cache` when it is remote (a local set, or no
+    cache: the set unchanged). Files the manifest gives no sha256 for (records before schema 1.1) are not cached."""
+    from smartpretrain.schema.storage import is_url
+
+    if cache is None or not is_url(shard_set.root):
+        return shard_set
+    files: dict[str, tuple[str, int | None]] = {}
+    for shard, entry in enumerate(shard_set.entries):
+        files[shard_set.location(shard)] = (str(entry["sha256"]), int(entry["bytes"]))
+        if entry.get("index") and entry.get("index_sha256"):
+            files[shard_set.where(entry["index"])] = (str(entry["index_sha256"]), None)
+    return dataclasses.replace(shard_set, storage=CachedStorage(shard_set.storage, cache, files))

@@ -1,0 +1,168 @@
+"""The local cache of remote shard sets (schema/storage/cache.py), against a real HTTP server whose request log
+shows what was fetched: verified entries, one fetch per machine, least-recently-used eviction that spares files in
+use, nothing half-written taken for an entry."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import multiprocessing
+import os
+import time
+from pathlib import Path
+
+import pytest
+from logged_server import logged_server
+from smartpretrain.schema.shardfile import ShardError
+from smartpretrain.schema.shardset import ShardSet
+from smartpretrain.schema.storage.cache import CacheError, ShardCache, cached, parse_size
+from synthetic_shards import write_synthetic_set
+
+
+@pytest.fixture
+def served(tmp_path: Path):
+    root = tmp_path / "www"
+    ids = write_synthetic_set(root / "synthetic" / "train", 24, 6)
+    with logged_server(root) as (url, log):
+        yield root, url + "synthetic/train/", log, ids
+
+
+def manifest(root: Path) -> dict:
+    return json.loads((root / "synthetic" / "train" / "manifest.json").read_text())
+
+
+def test_parse_size() -> None:
+    assert parse_size("20GB") == 20 * 10**9 and parse_size("512MiB") == 512 * 2**20
+    assert parse_size("1.5g") == 1_500_000_000 and parse_size(300) == 300 and parse_size("300") == 300
+    assert parse_size(None) is None
+    with pytest.raises(ValueError, match="not a size"):
+        parse_size("20 parsecs")
+
+
+def test_entries_are_fetched_once_verified_and_read_locally_after(served, tmp_path: Path) -> None:
+    root, url, log, ids = served
+    cache = ShardCache(tmp_path / "cache")
+    for _ in range(2):  # the second pass reads nothing from the server
+        (shard_set,) = ShardSet.resolve(url)
+        shard_set = cached(shard_set, cache)
+        got = [sample.scenario.scenario_id for sample in shard_set.iter_samples()]
+        assert got == ids
+        for shard in range(len(shard_set.entries)):  # the member-by-member path and range reads too
+            shard_set.load(shard)
+            shard_set.load_span(shard, 1, 3)
+    tars = [path for path, _, _ in log.shard_requests() if path.endswith(".tar")]
+    assert sorted(tars) == sorted(f"/synthetic/train/{e['path']}" for e in manifest(root)["shards"])  # once each
+    records = [path for path, _, _ in log.shard_requests() if path.endswith(".json")]
+    assert len(records) == len(set(records)) == 4
+    for entry in manifest(root)["shards"]:  # content-addressed by the manifest's sha256, and that is its content
+        stored = cache.path(entry["sha256"]).read_bytes()
+        assert hashlib.sha256(stored).hexdigest() == entry["sha256"]
+        assert stored == (root / "synthetic" / "train" / entry["path"]).read_bytes()
+
+
+def _fetch_together(folder: str, url: str, sha256: str, size: int, barrier, out: str) -> None:
+    from smartpretrain.schema.storage import storage_for
+    from smartpretrain.schema.storage.cache import ShardCache
+
+    cache = ShardCache(folder)
+    barrier.wait()
+    lease = cache.get(url, sha256, size, lambda: storage_for(url).read(url))
+    Path(out).write_bytes(bytes(lease.read()))
+
+
+def test_processes_fetching_one_shard_at_once_fetch_it_once(served, tmp_path: Path) -> None:
+    root, url, log, _ = served
+    entry = manifest(root)["shards"][2]
+    barrier = multiprocessing.get_context("fork").Barrier(4)
+    processes = [multiprocessing.get_context("fork").Process(
+        target=_fetch_together, args=(str(tmp_path / "cache"), url + entry["path"], entry["sha256"], entry["bytes"],
+                                      barrier, str(tmp_path / f"out{i}"))) for i in range(4)]
+    for process in processes:
+        process.start()
+    for process in processes:
+        process.join(60)
+        assert process.exitcode == 0
+    assert [r[0] for r in log.shard_requests()] == [f"/synthetic/train/{entry['path']}"]  # one GET for four
+    expected = (root / "synthetic" / "train" / entry["path"]).read_bytes()
+    assert all((tmp_path / f"out{i}").read_bytes() == expected for i in range(4))
+
+
+def test_least_recently_used_is_evicted_never_a_file_in_use(served, tmp_path: Path) -> None:
+    root, url, log, _ = served
+    entries = manifest(root)["shards"]
+    limit = entries[0]["bytes"] + entries[1]["bytes"] + entries[2]["bytes"] // 2  # room for two shards
+    cache = ShardCache(tmp_path / "cache", limit)
+    (shard_set,) = ShardSet.resolve(url)
+    shard_set = cached(shard_set, cache)
+    inside = lambda: {i for i, e in enumerate(entries) if cache.path(e["sha256"]).exists()}  # noqa: E731
+
+    def read(shard: int) -> None:
+        bytes(shard_set.read_shard(shard))
+
+    read(0)
+    read(1)
+    assert inside() == {0, 1}
+    time.sleep(0.02)
+    read(0)  # a hit: 0 is now the most recently used
+    time.sleep(0.02)
+    read(2)
+    assert inside() == {0, 2}  # 1, the least recently used, went
+    held = [shard_set.storage.read(shard_set.location(i), mapped=True) for i in (0, 2)]  # in use (mapped)
+    time.sleep(0.02)
+    read(3)
+    assert inside() == {0, 2, 3} and cache.size() > limit  # in use: kept, over the limit by them
+    assert bytes(held[0][:10]) == (root / "synthetic" / "train" / entries[0]["path"]).read_bytes()[:10]
+    del held  # the maps gone, the leases end
+    time.sleep(0.02)
+    read(1)
+    assert inside() == {3, 1} and cache.size() <= limit  # the two least recently used went
+    assert len([r for r in log.shard_requests() if r[0].endswith(".tar")]) == 5  # 0, 1, 2, 3, then 1 again
+
+
+def test_bytes_that_do_not_match_the_manifest_are_not_cached(served, tmp_path: Path) -> None:
+    root, url, log, _ = served
+    (shard_set,) = ShardSet.resolve(url)  # the manifest read before the shard is swapped on the server
+    entry = manifest(root)["shards"][1]
+    tar = root / "synthetic" / "train" / entry["path"]
+    data = bytearray(tar.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    tar.write_bytes(bytes(data))
+    cache = ShardCache(tmp_path / "cache")
+    with pytest.raises(ShardError, match=r"shard-000001.tar.*sha256 [0-9a-f]{64} does not match the manifest"):
+        cached(shard_set, cache).read_shard(1)
+    assert not cache.path(entry["sha256"]).exists() and cache.size() == 0
+    with pytest.raises(CacheError, match="not a sha256"):
+        cache.get("x", "../../etc/passwd", None, lambda: b"")
+
+
+def test_a_fetch_killed_half_way_leaves_no_entry_and_its_temp_is_removed(served, tmp_path: Path) -> None:
+    """A process killed (SIGKILL) while it writes an entry: no file under the entry's name; the next reader
+    fetches it again and the leftover temp file goes at the next eviction."""
+    root, url, log, _ = served
+    entry = manifest(root)["shards"][0]
+    folder = tmp_path / "cache"
+    cache = ShardCache(folder)
+    pid = os.fork()
+    if pid == 0:  # the child: write half of the entry the way _insert does, then die before the rename
+        tmp = cache.path(entry["sha256"]).with_name(f".{entry['sha256']}.tmp-{os.getpid()}-dead")
+        tmp.parent.mkdir(parents=True, exist_ok=True)
+        with open(tmp, "wb") as f:
+            f.write(b"\0" * 100)
+            f.flush()
+            os.kill(os.getpid(), 9)
+    os.waitpid(pid, 0)
+    assert not cache.path(entry["sha256"]).exists()
+    assert list(folder.glob("objects/*/.*.tmp-*"))
+    (shard_set,) = ShardSet.resolve(url)
+    data = bytes(cached(shard_set, cache).read_shard(0))
+    assert data == (root / "synthetic" / "train" / entry["path"]).read_bytes()
+    assert not list(folder.glob("objects/*/.*.tmp-*"))  # removed by the eviction after the insertion
+
+
+def test_a_local_set_is_not_cached_and_an_unusable_folder_is_one_line(served, tmp_path: Path) -> None:
+    root, _, _, _ = served
+    (local,) = ShardSet.resolve(root / "synthetic" / "train")
+    assert cached(local, ShardCache(tmp_path / "cache")) is local
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(CacheError, match="cache folder .*file"):
+        ShardCache(tmp_path / "file" / "cache")
