@@ -37,10 +37,10 @@ from smartpretrain.convert.inputs import (
     read_stats,
     write_stats,
 )
-from smartpretrain.convert.parent_watch import exit_if_orphaned, watch_parent
 from smartpretrain.convert.tracks import TrackStats
 from smartpretrain.schema import AgentType, ValidationError, encode, validate
 from smartpretrain.schema.manifest import MANIFEST_FORMAT, MANIFEST_NAME, SKIPPED_NAME, member_name
+from smartpretrain.schema.parent_watch import exit_if_orphaned, watch_parent
 from smartpretrain.schema.progress import progress_bar
 from smartpretrain.schema.setio import (
     atomic_write,

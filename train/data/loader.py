@@ -19,11 +19,13 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 from collections.abc import Callable, Iterator
 from typing import Any
 
 import numpy as np
 import torch
+from smartpretrain.schema.parent_watch import watch_parent
 from torch.utils.data import DataLoader, Dataset
 
 
@@ -139,9 +141,22 @@ def loader_settings(device: torch.device, batch_size: int, num_workers: int) -> 
     return settings
 
 
+class WatchParent:
+    """worker_init_fn: the worker dies with the trainer that started it (schema/parent_watch.py: after `kill -9` or
+    SIGTERM of sp-train every DataLoader worker was still alive 28 minutes later), then runs `then` if given."""
+
+    def __init__(self, parent_pid: int, then: Callable[[int], None] | None = None) -> None:
+        self.parent_pid, self.then = parent_pid, then
+
+    def __call__(self, worker_id: int) -> None:
+        watch_parent(self.parent_pid)
+        if self.then is not None:
+            self.then(worker_id)
+
+
 class BatchLoader:
     """`DataLoader(dataset, batch_size, num_workers, collate_fn, **options)` with the numpy hand-off when there are
-    workers, and pinning that understands it (`pin_memory=True`).
+    workers, and pinning that understands it (`pin_memory=True`); its workers die with the process that made it.
 
     Iterating yields the collate's batches with tensors, exactly as a plain DataLoader would.
     """
@@ -152,6 +167,8 @@ class BatchLoader:
         self.pin_memory = bool(loader_options.get("pin_memory", False))
         self.wrapped = self.num_workers > 0 or self.pin_memory
         collate = _HandoffCollate(collate_fn, pack=self.num_workers > 0) if self.wrapped else collate_fn
+        if self.num_workers > 0:
+            loader_options["worker_init_fn"] = WatchParent(os.getpid(), loader_options.get("worker_init_fn"))
         self.loader = DataLoader(dataset, batch_size=batch_size, num_workers=self.num_workers, collate_fn=collate,
                                  **loader_options)
 
