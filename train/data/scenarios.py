@@ -33,6 +33,13 @@ from smartpretrain.schema.shardset import LoadedShard
 from smartpretrain.schema.storage.cache import ShardCache, cached
 from smartpretrain.schema.versioning import SchemaVersionError
 from smartpretrain.train.data.sample_split import consumer_positions
+from smartpretrain.train.data.verified import (
+    VerifiedMembers,
+    file_identity,
+    first_positions,
+    identity_tag,
+    local_file,
+)
 from torch.utils.data import IterableDataset, get_worker_info
 
 
@@ -71,6 +78,8 @@ class ScenarioDataset(IterableDataset):
         warn_if_mixed(self.sets)
         self._shards = [(s, i) for s, shard_set in enumerate(self.sets) for i in range(len(shard_set.entries))]
         self.counts = [self.sets[s].counts[i] for s, i in self._shards]
+        self._first = first_positions(self.counts)
+        self._verified = VerifiedMembers(sum(self.counts))  # shared with the workers (verified.py)
         self.shuffle, self.seed, self.shuffle_buffer = shuffle, int(seed), int(shuffle_buffer)
         self.verify, self.skip_corrupt, self.transform = verify, skip_corrupt, transform
         self.rank = _layout(rank, "RANK", lambda: torch.distributed.get_rank(), 0)
@@ -104,19 +113,20 @@ class ScenarioDataset(IterableDataset):
         spans = self._spans(shard_ids, members)
         # Loaded spans kept while their members may still come (a shuffle window spans a few shards).
         keep = 2 + self.shuffle_buffer // max(1, min((c for c in self.counts if c), default=1)) if self.shuffle else 1
-        cache: OrderedDict[int, LoadedShard | None] = OrderedDict()
+        cache: OrderedDict[int, tuple[LoadedShard | None, int]] = OrderedDict()
         for shard_id, member in zip(shard_ids.tolist(), members.tolist()):
             first, stop = spans[shard_id]
             if shard_id not in cache:
                 cache[shard_id] = self._load(shard_id, first, stop)
                 while len(cache) > keep:
                     cache.popitem(last=False)
-            loaded = cache[shard_id]
+            loaded, tag = cache[shard_id]
             if loaded is None:  # a shard that could not be read or checked, skipped
                 self.skipped += 1
                 continue
             try:
-                scenario = decode(loaded.blob(member - first), writable=True)
+                blob = self._verified.blob(loaded, self._first[shard_id] + member, member - first, tag)
+                scenario = decode(blob, writable=True)
             except (DecodeError, SchemaVersionError) as exc:
                 error = ShardError(f"{loaded.where}: sample {loaded.members[member - first][0]}: {exc}")
                 if not self.skip_corrupt:
@@ -134,11 +144,21 @@ class ScenarioDataset(IterableDataset):
             spans[shard_id] = (int(mine.min()), int(mine.max()) + 1)
         return spans
 
-    def _load(self, shard_id: int, first: int, stop: int) -> LoadedShard | None:
+    def _load(self, shard_id: int, first: int, stop: int) -> tuple[LoadedShard | None, int]:
+        """(members first..stop-1 of a shard, the identity tag of its file: verified.py). A shard on local disk (or
+        in the cache) is mapped and its members taken from the map (no copy); a remote one is range-read."""
         set_index, shard = self._shards[shard_id]
+        shard_set = self.sets[set_index]
+        path = local_file(shard_set, shard)
+        before = file_identity(path)
         try:
-            return self.sets[set_index].load_span(shard, first, stop, self.verify)
+            if path is None:
+                return shard_set.load_span(shard, first, stop, self.verify), 0
+            whole = shard_set.load(shard, self.verify)
+            span = LoadedShard(whole.where, whole.data, whole.members[first:stop],
+                               None if whole.digests is None else whole.digests[first:stop])
+            return span, identity_tag(before, file_identity(path))
         except ShardError:
             if not self.skip_corrupt:
                 raise
-            return None
+            return None, 0

@@ -61,6 +61,13 @@ from smartpretrain.train.data.plan import (
     rank_positions,
     worker_positions,
 )
+from smartpretrain.train.data.verified import (
+    VerifiedMembers,
+    file_identity,
+    first_positions,
+    identity_tag,
+    local_file,
+)
 from torch.utils.data import IterableDataset, get_worker_info
 
 SHARED_INTERVALS = 4096  # done intervals persistent workers can follow (each elastic resume adds <= its ranks)
@@ -126,6 +133,9 @@ class ShardStream(IterableDataset):
         self.skipped = 0
         self._shard_errors: dict[int, str] = {}  # why a shard skipped by `skip_corrupt` could not be used
         self.total = sum(c for g in self.groups for _, c in g)
+        counts = [self.sets[s].counts[i] for s, i in self._shard_of]
+        self._first = first_positions(counts)
+        self._verified = VerifiedMembers(self.total)  # before any worker starts: shared with them (verified.py)
         positive = [c for g in self.groups for _, c in g if c > 0]
         # Cache sizing only (a shard evicted too early is read again, never lost): the median shard size, not the
         # smallest, so one short last shard cannot make every worker hold dozens of ~40 MB shards.
@@ -266,9 +276,12 @@ class ShardStream(IterableDataset):
         worker, num_workers = (info.id, info.num_workers) if info is not None else (0, 1)
         shard_ids, member_ids = self.positions(worker, num_workers)
         keep = math.ceil((self.shuffle_buffer + num_workers * self.batch_size) / self._typical_count) + 2
-        cache: OrderedDict[int, LoadedShard | None] = OrderedDict()
+        cache: OrderedDict[int, tuple[LoadedShard | None, int]] = OrderedDict()
         self._taken = 0
-        read_ahead = _ReadAhead(self._load, shard_ids)
+        needed: dict[int, list[int]] = {}
+        for shard_id, member in zip(shard_ids.tolist(), member_ids.tolist()):
+            needed.setdefault(shard_id, []).append(member)
+        read_ahead = _ReadAhead(self._load, lambda shard_id: self._load_ahead(shard_id, needed[shard_id]), shard_ids)
         try:
             for shard_id, member in zip(shard_ids.tolist(), member_ids.tolist()):
                 if shard_id not in cache:
@@ -277,7 +290,7 @@ class ShardStream(IterableDataset):
                         cache.popitem(last=False)
                 else:
                     cache.move_to_end(shard_id)
-                loaded = cache[shard_id]
+                loaded, tag = cache[shard_id]
                 if loaded is None:  # a corrupt shard, skipped
                     self.skipped += 1
                     self._taken += 1
@@ -286,7 +299,8 @@ class ShardStream(IterableDataset):
                     continue
                 key = loaded.members[member][0]
                 try:
-                    scenario = decode(loaded.blob(member))  # a view (no 100 KB copy per sample), digest checked
+                    # a view (no 100 KB copy per sample), its digest checked unless checked in this file before
+                    scenario = decode(self._verified.blob(loaded, self._first[shard_id] + member, member, tag))
                 except (DecodeError, SchemaVersionError) as exc:
                     error = ShardError(f"{loaded.where}: sample {key}: {exc}")
                     if not self.skip_corrupt:
@@ -301,18 +315,28 @@ class ShardStream(IterableDataset):
         finally:
             read_ahead.close()
 
-    def _load(self, shard_id: int) -> LoadedShard | None:
-        """The shard ready to decode (ShardSet.load: its members checked one by one where its record allows), or
-        None for a corrupt shard that `skip_corrupt` skips."""
+    def _load(self, shard_id: int) -> tuple[LoadedShard | None, int]:
+        """(the shard ready to decode, the identity tag of its file: verified.py). ShardSet.load checks its members
+        one by one where its record allows; None for a corrupt shard that `skip_corrupt` skips."""
         set_index, shard = self._shard_of[shard_id]
+        path = local_file(self.sets[set_index], shard)
+        before = file_identity(path)
         try:
-            return self.sets[set_index].load(shard, self.verify)
+            loaded = self.sets[set_index].load(shard, self.verify)
         except ShardError as exc:
             if not self.skip_corrupt:
                 raise
             where = self.location(shard_id)
             self._shard_errors[shard_id] = str(exc).removeprefix(f"{where}: ")
-            return None
+            return None, 0
+        return loaded, identity_tag(before, file_identity(path))
+
+    def _load_ahead(self, shard_id: int, members: list[int]) -> tuple[LoadedShard | None, int]:
+        """`_load` in the read-ahead thread, then the check of the members this worker will take from it."""
+        loaded, tag = self._load(shard_id)
+        if loaded is not None:
+            self._verified.check_ahead(loaded, self._first[shard_id], members, tag)
+        return loaded, tag
 
     def location(self, shard_id: int) -> str:
         """Where shard `shard_id` (global id) is: its path or URL."""
@@ -323,27 +347,29 @@ class ShardStream(IterableDataset):
 class _ReadAhead:
     """Loads shards in the order of their first use, one shard ahead, in a single background thread.
 
-    `load(shard)` returns that shard's `LoadedShard` (or None) — from the thread when it was read ahead, else read now —
-    and starts reading the next shard of the first-use order. Errors surface in `load`, in the caller's thread.
+    `load(shard)` returns that shard's `load_now` result — from the thread (`load_ahead`, which also checks the
+    members to come) when it was read ahead, else read now — and starts reading the next shard of the first-use
+    order. Errors surface in `load`, in the caller's thread.
     """
 
-    def __init__(self, load: Callable[[int], LoadedShard | None], shard_ids: np.ndarray) -> None:
+    def __init__(self, load_now: Callable[[int], Any], load_ahead: Callable[[int], Any], shard_ids: np.ndarray
+                 ) -> None:
         _, first = np.unique(shard_ids, return_index=True)
         self._order = shard_ids[np.sort(first)].tolist()
         self._next = {shard: self._order[i + 1] for i, shard in enumerate(self._order[:-1])}
-        self._read = load
+        self._read, self._read_ahead = load_now, load_ahead
         self._pool: ThreadPoolExecutor | None = None
         self._pending: dict[int, Future] = {}
         self._requested: set[int] = set()  # each shard is read ahead at most once (a reload after eviction is not)
 
-    def load(self, shard_id: int) -> LoadedShard | None:
+    def load(self, shard_id: int) -> Any:
         future = self._pending.pop(shard_id, None)
         upcoming = self._next.get(shard_id)
         if upcoming is not None and upcoming not in self._requested:
             self._requested.add(upcoming)
             if self._pool is None:
                 self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="shard-read-ahead")
-            self._pending[upcoming] = self._pool.submit(self._read, upcoming)
+            self._pending[upcoming] = self._pool.submit(self._read_ahead, upcoming)
         return self._read(shard_id) if future is None else future.result()
 
     def close(self) -> None:

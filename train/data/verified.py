@@ -1,0 +1,92 @@
+"""Which members of a stream's shards have had their bytes checked, so that each is hashed once per file, not once
+per epoch and worker; and checking them ahead, off the decoding thread.
+
+Checking every member's sha256 each time it is decoded cost about a fifth of a ShardStream's time (hashing runs at
+~0.5 GB/s here, decoding at ~0.2 GB/s of records), in every epoch, where the peer loaders check nothing. A member
+needs checking again only if its bytes can have changed, i.e. if the file holding them did: the same rule the
+converter uses to trust a shard it wrote before (size + mtime, convert/inputs.py), made stricter with the inode,
+device and ctime (which no user call can set back). So each member's check is recorded, in memory shared by every
+DataLoader worker of the stream (inherited or pickled at worker start, like the stream's shared position), as the
+identity of the file it was checked in; a member whose file still has that identity is not hashed again. Bytes read
+from a server without a local copy have no file: they are always checked. The read-ahead thread checks the members
+this worker will take from the next shard while the current one is decoded (hashlib releases the GIL), so the
+first epoch's checks mostly leave the decoding thread too. A member whose check fails is never recorded: it is
+checked again where it is taken, which raises or skips it as before.
+"""
+
+from __future__ import annotations
+
+import itertools
+import multiprocessing
+import os
+from typing import Any
+
+from smartpretrain.schema.codec import DecodeError
+from smartpretrain.schema.shardset import LoadedShard, ShardSet
+from smartpretrain.schema.storage import is_url
+from smartpretrain.schema.storage.cache import CachedStorage
+
+MAX_RECORDED = 50_000_000  # samples over which nothing is recorded (8 bytes each in shared memory)
+
+
+def local_file(shard_set: ShardSet, shard: int) -> str | None:
+    """The local file a shard is read from (a local set's, or a remote set's cached copy), else None."""
+    if not is_url(shard_set.root):
+        return shard_set.location(shard)
+    if isinstance(shard_set.storage, CachedStorage):
+        return str(shard_set.storage.cache.path(shard_set.entries[shard]["sha256"]))
+    return None
+
+
+def file_identity(path: str | None) -> tuple[int, ...] | None:
+    """(device, inode, size, mtime ns, ctime ns) of a file, or None."""
+    if path is None:
+        return None
+    try:
+        s = os.stat(path)
+    except OSError:
+        return None
+    return s.st_dev, s.st_ino, s.st_size, s.st_mtime_ns, s.st_ctime_ns
+
+
+def identity_tag(before: tuple[int, ...] | None, after: tuple[int, ...] | None) -> int:
+    """A nonzero 63-bit tag for a file that had the same identity before and after it was read; 0 otherwise."""
+    if before is None or before != after:
+        return 0
+    return (hash(before) & (2**62 - 1)) | 1
+
+
+def first_positions(counts: list[int]) -> list[int]:
+    """The global sample position of each shard's first member (shards in order, `counts` samples each)."""
+    return [0, *itertools.accumulate(counts)][:len(counts)]
+
+
+class VerifiedMembers:
+    """Per global sample position, the tag of the file its member was last checked in (0: never)."""
+
+    def __init__(self, total: int) -> None:
+        self._tags: Any = multiprocessing.RawArray("q", total) if 0 < total <= MAX_RECORDED else None
+
+    def blob(self, loaded: LoadedShard, position: int, member: int, tag: int) -> memoryview:
+        """Member `member` of `loaded` (global position `position`): checked unless it was checked in this file."""
+        if loaded.digests is None or not tag or self._tags is None:
+            return loaded.blob(member)
+        if self._tags[position] == tag:
+            _, offset, size = loaded.members[member]
+            return memoryview(loaded.data)[offset:offset + size]
+        blob = loaded.blob(member)  # DecodeError on a mismatch: not recorded
+        self._tags[position] = tag
+        return blob
+
+    def check_ahead(self, loaded: LoadedShard, first_position: int, members: list[int], tag: int) -> None:
+        """Check `members` of `loaded` now (the read-ahead thread) and record those that pass."""
+        if loaded.digests is None or not tag or self._tags is None:
+            return
+        for member in members:
+            position = first_position + member
+            if self._tags[position] != tag:
+                try:
+                    loaded.blob(member)
+                except DecodeError:
+                    continue
+                self._tags[position] = tag
