@@ -11,7 +11,8 @@ missing. What it guarantees:
 - Atomic: written under a temp name, fsynced, renamed; a crash leaves a temp file that the next eviction removes,
   never an entry that looks complete.
 - Shared: each entry has a lock file (`flock`). A fetch holds it exclusively, so ranks and DataLoader workers of one
-  machine that want the same shard fetch it once: the others wait and then read the copy. A reader holds it shared
+  machine that want the same shard fetch it once: the others wait and then read the copy (a fetcher takes the lock
+  without waiting and retries: waiting for it would also wait for every reader's lease). A reader holds it shared
   for as long as it uses the file (a memory map lives as long as the map), so eviction never removes a file in use.
 - Bounded: after each insertion, least-recently-used entries (a hit refreshes the file's mtime) are removed until
   the cache is within `limit` bytes; files in use are skipped, so the cache exceeds the limit by at most them.
@@ -27,6 +28,7 @@ import hashlib
 import mmap
 import os
 import re
+import time
 import uuid
 import weakref
 from collections.abc import Callable
@@ -47,6 +49,7 @@ _UNITS = {"": 1, "b": 1, "k": 10**3, "kb": 10**3, "m": 10**6, "mb": 10**6, "g": 
           "tb": 10**12, "kib": 2**10, "mib": 2**20, "gib": 2**30, "tib": 2**40}
 _SIZE = re.compile(r"^\s*(\d+(?:\.\d+)?)\s*([a-z]*)\s*$")
 _SHA256 = re.compile(r"^[0-9a-f]{64}$")
+RETRY_S = 0.02  # how often a process waiting for another's fetch looks again
 
 
 class CacheError(RemoteError):
@@ -126,13 +129,19 @@ class ShardCache:
         lock = self._lock(sha256)
         try:
             while True:
-                _flock(lock, "shared")
+                _flock(lock, "shared")  # waits only while another process fetches this entry
                 data_fd = _open_if_whole(path, size)
                 if data_fd is not None:
                     with contextlib.suppress(OSError):
                         os.utime(path)  # a hit: the most recently used entry
                     return Lease(path, data_fd, lock)
-                _flock(lock, "exclusive")  # one fetcher per entry; the others wait here, then find it
+                # Missing: fetch it under an exclusive lock, taken without waiting (a blocking request would wait
+                # for every reader's lease, and a reader may be waiting for this process: a deadlock between the
+                # DataLoader workers of one rank). Whoever holds it is fetching, or checking, briefly.
+                _flock(lock, "unlock")
+                if not _try_exclusive(lock):
+                    time.sleep(RETRY_S)
+                    continue
                 found = _open_if_whole(path, size)
                 if found is not None:  # fetched by another process meanwhile
                     os.close(found)
@@ -222,7 +231,17 @@ class ShardCache:
 
 def _flock(fd: int | None, mode: str) -> None:
     if fd is not None:
-        fcntl.flock(fd, fcntl.LOCK_SH if mode == "shared" else fcntl.LOCK_EX)
+        fcntl.flock(fd, {"shared": fcntl.LOCK_SH, "exclusive": fcntl.LOCK_EX, "unlock": fcntl.LOCK_UN}[mode])
+
+
+def _try_exclusive(fd: int | None) -> bool:
+    if fd is None:
+        return True
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        return False
+    return True
 
 
 def _open_if_whole(path: Path, size: int | None) -> int | None:

@@ -166,3 +166,37 @@ def test_a_local_set_is_not_cached_and_an_unusable_folder_is_one_line(served, tm
     (tmp_path / "file").write_text("x")
     with pytest.raises(CacheError, match="cache folder .*file"):
         ShardCache(tmp_path / "file" / "cache")
+
+
+def test_a_reader_waiting_for_a_fetch_is_not_held_up_by_other_readers_leases(served, tmp_path: Path) -> None:
+    """Two DataLoader workers found a shard missing; one fetched it and kept reading it (its lease: the lock held
+    shared). The other must then read the copy, not wait for an exclusive lock until the first lets go (it may be
+    waiting for the second: they deadlocked)."""
+    import fcntl
+    import threading
+
+    root, url, log, _ = served
+    entry = manifest(root)["shards"][0]
+    cache = ShardCache(tmp_path / "cache")
+    holder = os.open(cache.folder / "locks" / f"{entry['sha256']}.lock", os.O_RDWR | os.O_CREAT)
+    fcntl.flock(holder, fcntl.LOCK_SH)  # the first worker, between its fetch and its lease
+    fetched: list[str] = []
+    got: dict = {}
+
+    def second_worker() -> None:
+        lease = cache.get(url + entry["path"], entry["sha256"], entry["bytes"], lambda: fetched.append("!") or b"")
+        got["data"] = bytes(lease.read())
+
+    thread = threading.Thread(target=second_worker, daemon=True)
+    thread.start()
+    time.sleep(0.3)
+    assert thread.is_alive() and not fetched  # the entry is missing and being fetched by the other: it waits
+    data = (root / "synthetic" / "train" / entry["path"]).read_bytes()
+    cache.path(entry["sha256"]).parent.mkdir(parents=True, exist_ok=True)
+    cache.path(entry["sha256"]).write_bytes(data)  # the first worker's fetch lands; it keeps its lease
+    thread.join(10)
+    try:
+        assert not thread.is_alive(), "the second worker waits for the first worker's lease (a deadlock)"
+        assert got["data"] == data and not fetched
+    finally:
+        os.close(holder)
