@@ -24,7 +24,9 @@ REPO = Path(__file__).resolve().parents[2]
 HEAVY = ("torch", "av2", "polars", "pandas", "matplotlib", "google.protobuf", "pyarrow", "typer", "tqdm", "fsspec")
 READER_MODULES = ("smartpretrain.schema", "smartpretrain.schema.shardset", "smartpretrain.schema.shards",
                   "smartpretrain.schema.manifest", "smartpretrain.schema.storage", "smartpretrain.schema.serve",
-                  "smartpretrain.schema.validate", "smartpretrain.schema.card", "smartpretrain.schema.mixing")
+                  "smartpretrain.schema.validate", "smartpretrain.schema.card", "smartpretrain.schema.mixing",
+                  "smartpretrain.schema.storage.cache", "smartpretrain.schema.distinct_sets",
+                  "smartpretrain.schema.parent_watch")
 
 READ_OVER_HTTP = textwrap.dedent("""
     import json, subprocess, sys

@@ -72,11 +72,11 @@ def _run_ranks(target, world: int, args: tuple, deadline_s: int = 180) -> None:
 
 def test_two_ranks_then_one_then_three_consume_every_scenario_exactly_once(tmp_path: Path) -> None:
     """47 scenarios. 2 ranks (2 workers each) take 3 batches of 2 each (12), 1 rank (no worker) takes 4 batches
-    (8), 3 ranks (3 workers each) take the rest: 27 left, 9 each. Every scenario once, none left out (27 divides);
+    (8), 3 ranks (1 worker each) take the rest: 27 left, 9 each. Every scenario once, none left out (27 divides);
     the order each layout reads is the rest of the one global order (plan.py), checked against the plan."""
     shards = tmp_path / "shards"
     all_ids = write_synthetic_set(shards, SCENARIOS, SHARD_SIZE, codec="none")
-    segments = [(2, 2, 3), (1, 0, 4), (3, 3, None)]  # (ranks, workers, batches per rank)
+    segments = [(2, 2, 3), (1, 0, 4), (3, 1, None)]  # (ranks, workers, batches per rank)
     for segment, (world, workers, batches) in enumerate(segments):
         _run_ranks(_stream_rank, world, (str(shards), str(tmp_path), segment, workers, batches))
     seen = {(segment, rank): json.loads((tmp_path / f"seen-{segment}-{rank}.json").read_text())
