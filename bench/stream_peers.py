@@ -302,7 +302,10 @@ def main() -> None:
     parser.add_argument("--work", type=Path, default=None, help="keep the generated data here (reused)")
     parser.add_argument("--json", type=Path, default=REPO / "bench" / "results" / "stream_peers.json")
     parser.add_argument("--md", type=Path, default=REPO / "bench" / "results" / "stream_peers.md")
+    parser.add_argument("--from-json", type=Path, default=None, help="only write the report of an earlier run's JSON")
     args = parser.parse_args()
+    if args.from_json is not None:
+        return rerender(args.from_json, args)
     work = args.work or Path(tempfile.mkdtemp(prefix="stream-peers-"))
     info = machine()
     ours, blobs = make_data(work, args.distinct, args.scenarios, args.shard_size)
@@ -353,35 +356,54 @@ def main() -> None:
     report(results, info, sizes, args)
 
 
-def report(results: dict, info: dict, sizes: dict, args) -> None:
-    rows, table = [], {}
-    for key, by_loader in results.items():
-        mode, workers, what = key.split("|")
-        median = {name: statistics.median(values) for name, values in by_loader.items()}
-        table[key] = {"median": median, "all": by_loader}
-        if what == "shard GETs":
-            continue
-        base, plain = median.get("ShardStream"), median.get("ScenarioDataset")
-        for name, value in sorted(median.items()):
-            rows.append((mode, workers, what, name, value, value / base if base else float("nan"),
-                         value / plain if plain else float("nan")))
-    lines = [f"# ShardStream and ScenarioDataset vs peer loaders ({info['date']}, load {info['loadavg_at_start']} at "
-             f"start, {loadavg()} at end)", "",
-             f"`{' '.join(['.venv/bin/python', 'bench/stream_peers.py'] + sys.argv[1:])}`: {args.scenarios} AV2 "
-             f"scenarios ({args.distinct} distinct, --tracks all), batch {BATCH}, median of {args.repeats} "
-             f"interleaved repeats; bytes on disk {sizes}.", "",
-             "| mode | workers | epoch | loader | scenarios/s | / ShardStream | / ScenarioDataset |",
-             "|---|---|---|---|---|---|---|"]
-    lines += [f"| {m} | {w} | {e} | {n} | {v:.0f} | {r:.2f} | {p:.2f} |" for m, w, e, n, v, r, p in rows]
-    gets = {k: v for k, v in table.items() if k.endswith("shard GETs")}
+OURS = ("ShardStream", "ScenarioDataset")
+
+
+def report(results: dict, info: dict, sizes: dict, args, end_load: list[float] | None = None,
+           command: str | None = None) -> None:
+    """The Markdown table (ours and each peer in scenarios/s, and ours over the fastest peer: the target is >= 1.0)
+    and the JSON of every repeat."""
+    end_load = end_load or loadavg()
+    table = {key: {"median": {n: statistics.median(v) for n, v in by.items()}, "all": by}
+             for key, by in results.items()}
+    peers = sorted({n for key, t in table.items() for n in t["median"] if n not in OURS})
+    command = command or " ".join([".venv/bin/python", "bench/stream_peers.py", *sys.argv[1:]])
+    lines = [f"# ShardStream and ScenarioDataset vs peer loaders ({info['date']}, load average "
+             f"{info['loadavg_at_start']} at start, {end_load} at end)", "",
+             f"`{command}`: {args.scenarios} AV2 "
+             f"scenarios ({args.distinct} distinct scenes, `--tracks all`), {BATCH} a batch, {args.epochs} epochs a "
+             f"run, median over {args.repeats} interleaved repeats, every loader's epoch checked against `decode()` "
+             f"field by field first; bytes on disk {sizes}. Scenarios/s; the last two columns are ours over the "
+             f"fastest peer in that row (target >= 1.0).", "",
+             "| mode | workers | epoch | " + " | ".join(OURS + tuple(peers)) + " | ShardStream / best peer | "
+             "ScenarioDataset / best peer |", "|---" * (5 + len(OURS) + len(peers)) + "|"]
+    for key in sorted(k for k in table if not k.endswith("shard GETs")):
+        mode, workers, epoch = key.split("|")
+        median = table[key]["median"]
+        cells = [f"{median[n]:.0f}" if n in median else "-" for n in OURS + tuple(peers)]
+        best = max((median[n] for n in peers if n in median), default=float("nan"))
+        ratios = [f"**{median[n] / best:.2f}**" if n in median else "-" for n in OURS]
+        lines.append(f"| {mode} | {workers} | {epoch} | " + " | ".join(cells + ratios) + " |")
+    gets = {k: t for k, t in table.items() if k.endswith("shard GETs")}
     if gets:
-        lines += ["", "Shard (chunk) requests to the server per run of " + str(args.epochs) + " epochs (median):", ""]
+        lines += ["", f"Shard (chunk) requests to the server per run of {args.epochs} epochs (median; "
+                  f"{len(list((Path(args.work or '.') / 'www' / 'ours').glob('shard-*.tar'))) or '?'} shards):", ""]
         lines += [f"- {k.split('|')[0]}, {k.split('|')[1]} workers: " +
-                  ", ".join(f"{n} {v:.0f}" for n, v in sorted(t['median'].items())) for k, t in gets.items()]
+                  ", ".join(f"{n} {v:.0f}" for n, v in sorted(t["median"].items())) for k, t in sorted(gets.items())]
     args.md.write_text("\n".join(lines) + "\n")
-    args.json.write_text(json.dumps({"machine": info, "loadavg_at_end": loadavg(), "args": {
-        k: str(v) for k, v in vars(args).items()}, "bytes_on_disk": sizes, "results": table}, indent=1))
+    args.json.write_text(json.dumps({"machine": info, "loadavg_at_end": end_load, "command": command, "args": {
+        k: str(v) for k, v in vars(args).items()}, "bytes_on_disk": sizes, "results": results}, indent=1))
     print("\n".join(lines))
+
+
+def rerender(path: Path, args) -> None:
+    """The report again from a JSON this script wrote (`--from-json`)."""
+    stored = json.loads(path.read_text())
+    for name in ("distinct", "scenarios", "repeats", "epochs"):
+        setattr(args, name, int(stored["args"][name]))
+    results = {k: v["all"] if "all" in v else v for k, v in stored["results"].items()}  # older files kept both
+    report(results, stored["machine"], stored["bytes_on_disk"], args, stored["loadavg_at_end"],
+           stored.get("command") or ".venv/bin/python bench/stream_peers.py")
 
 
 if __name__ == "__main__":

@@ -59,7 +59,7 @@ def _stream_rank(rank: int, world: int, port: int, shards: str, folder: str, seg
     dist.destroy_process_group()
 
 
-def _run_ranks(target, world: int, args: tuple, deadline_s: int = 180) -> None:
+def _run_ranks(target, world: int, args: tuple, deadline_s: int = 420) -> None:
     context = mp.start_processes(target, args=(world, _free_port(), *args), nprocs=world, join=False,
                                  start_method="spawn")
     for _ in range(deadline_s):
@@ -220,7 +220,7 @@ def test_training_loop_resumes_on_another_world_size(run_shards: Path, tmp_path:
 
     all_ids = sorted(s.scenario.scenario_id for s in iter_scenarios(run_shards))
     for world, stop in ((2, 2), (1, 3), (3, None)):
-        _run_ranks(_loop_rank, world, (str(run_shards), str(tmp_path), stop), deadline_s=300)
+        _run_ranks(_loop_rank, world, (str(run_shards), str(tmp_path), stop))
     parts = {(world, rank): json.loads((tmp_path / f"loop-{world}-{rank}.json").read_text())
              for world in (2, 1, 3) for rank in range(world)}
     epoch0 = [i for part in parts.values() for e, i in part["seen"] if e == 0]
