@@ -351,6 +351,8 @@ def main() -> None:
                     results.setdefault(f"{mode}|{workers}|shard GETs", {}).setdefault(name, []).append(shard_gets)
                 shutil.rmtree(cache, ignore_errors=True)
             print(f"repeat {repeat + 1}/{args.repeats} done; load {loadavg()}", flush=True)
+            args.repeats_done = repeat + 1
+            report(results, info, sizes, args, quiet=True)  # after every repeat: a cut-short run keeps its figures
     finally:
         server.kill()
     report(results, info, sizes, args)
@@ -360,7 +362,7 @@ OURS = ("ShardStream", "ScenarioDataset")
 
 
 def report(results: dict, info: dict, sizes: dict, args, end_load: list[float] | None = None,
-           command: str | None = None) -> None:
+           command: str | None = None, quiet: bool = False) -> None:
     """The Markdown table (ours and each peer in scenarios/s, and ours over the fastest peer: the target is >= 1.0)
     and the JSON of every repeat."""
     end_load = end_load or loadavg()
@@ -372,7 +374,8 @@ def report(results: dict, info: dict, sizes: dict, args, end_load: list[float] |
              f"{info['loadavg_at_start']} at start, {end_load} at end)", "",
              f"`{command}`: {args.scenarios} AV2 "
              f"scenarios ({args.distinct} distinct scenes, `--tracks all`), {BATCH} a batch, {args.epochs} epochs a "
-             f"run, median over {args.repeats} interleaved repeats, every loader's epoch checked against `decode()` "
+             f"run, median over {getattr(args, 'repeats_done', args.repeats)} interleaved repeats (of "
+             f"{args.repeats} asked), every loader's epoch checked against `decode()` "
              f"field by field first; bytes on disk {sizes}. Scenarios/s; the last two columns are ours over the "
              f"fastest peer in that row (target >= 1.0).", "",
              "| mode | workers | epoch | " + " | ".join(OURS + tuple(peers)) + " | ShardStream / best peer | "
@@ -393,7 +396,8 @@ def report(results: dict, info: dict, sizes: dict, args, end_load: list[float] |
     args.md.write_text("\n".join(lines) + "\n")
     args.json.write_text(json.dumps({"machine": info, "loadavg_at_end": end_load, "command": command, "args": {
         k: str(v) for k, v in vars(args).items()}, "bytes_on_disk": sizes, "results": results}, indent=1))
-    print("\n".join(lines))
+    if not quiet:
+        print("\n".join(lines))
 
 
 def rerender(path: Path, args) -> None:
@@ -401,6 +405,7 @@ def rerender(path: Path, args) -> None:
     stored = json.loads(path.read_text())
     for name in ("distinct", "scenarios", "repeats", "epochs"):
         setattr(args, name, int(stored["args"][name]))
+    args.repeats_done = int(stored["args"].get("repeats_done", args.repeats))
     results = {k: v["all"] if "all" in v else v for k, v in stored["results"].items()}  # older files kept both
     report(results, stored["machine"], stored["bytes_on_disk"], args, stored["loadavg_at_end"],
            stored.get("command") or ".venv/bin/python bench/stream_peers.py")
