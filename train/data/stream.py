@@ -21,8 +21,9 @@ reads shards through schema's ShardSet (local paths and URLs alike, every read c
    `yield_skips` too, a `SkippedSample` (shard, key, reason) stands in for each skipped sample instead: one item
    per position, so a DataLoader's batches stay the rank's chunks and a trainer counting items knows the exact
    position (and which samples were skipped, from inside the workers). A skipped position counts as consumed.
-3. Read-ahead. While the members of one shard are decoded, a background thread reads (and, for shards without
-   member digests, sha256-checks) the next shard this worker will need; file reads and hashlib release the GIL.
+3. Read-ahead. While the members of one shard are decoded, a background thread reads (and checks: verified.py)
+   the next shard this worker will need; file reads and hashlib release the GIL. Not with several DataLoader
+   workers over local shards, where the workers already use the cores.
    A sample is only yielded once its bytes have passed their check.
 
 A worker reads only the shards its positions need and keeps the last few (enough for a shuffle window) in memory.
@@ -52,6 +53,7 @@ from smartpretrain.schema.mixing import warn_if_mixed
 from smartpretrain.schema.scenario import Scenario
 from smartpretrain.schema.shardfile import ShardError
 from smartpretrain.schema.shardset import LoadedShard, ShardSet
+from smartpretrain.schema.storage import is_url
 from smartpretrain.schema.storage.cache import ShardCache, cached
 from smartpretrain.schema.versioning import SchemaVersionError
 from smartpretrain.train.data.plan import (
@@ -281,7 +283,11 @@ class ShardStream(IterableDataset):
         needed: dict[int, list[int]] = {}
         for shard_id, member in zip(shard_ids.tolist(), member_ids.tolist()):
             needed.setdefault(shard_id, []).append(member)
-        read_ahead = _ReadAhead(self._load, lambda shard_id: self._load_ahead(shard_id, needed[shard_id]), shard_ids)
+        # Reading ahead overlaps a download, or checks on a spare core; with several workers on local shards the
+        # workers use the cores and a thread per worker only contended with them (bench/stream_peers.py).
+        ahead = num_workers <= 1 or any(is_url(shard_set.root) for shard_set in self.sets)
+        read_ahead = _ReadAhead(self._load, lambda shard_id: self._load_ahead(shard_id, needed[shard_id]),
+                                shard_ids if ahead else shard_ids[:0])
         try:
             for shard_id, member in zip(shard_ids.tolist(), member_ids.tolist()):
                 if shard_id not in cache:
