@@ -39,11 +39,11 @@ from smartpretrain.convert.inputs import (
     write_stats,
 )
 from smartpretrain.convert.item_names import NON_UTF8_DETAIL, NON_UTF8_REASON, printable_items
-from smartpretrain.convert.parent_watch import exit_if_orphaned, watch_parent
 from smartpretrain.convert.plugin import DatasetPlugin
 from smartpretrain.convert.tracks import TrackStats
 from smartpretrain.schema import AgentType, ValidationError, encode, validate
 from smartpretrain.schema.manifest import MANIFEST_FORMAT, MANIFEST_NAME, SKIPPED_NAME, member_name
+from smartpretrain.schema.parent_watch import exit_if_orphaned, watch_parent
 from smartpretrain.schema.progress import progress_bar
 from smartpretrain.schema.setio import (
     atomic_write,

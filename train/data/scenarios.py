@@ -19,17 +19,27 @@ from __future__ import annotations
 import os
 from collections import OrderedDict
 from collections.abc import Callable, Iterator
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 from smartpretrain.schema.codec import DecodeError, decode
+from smartpretrain.schema.distinct_sets import resolve_distinct
 from smartpretrain.schema.mixing import warn_if_mixed
 from smartpretrain.schema.scenario import Scenario
 from smartpretrain.schema.shardfile import ShardError
-from smartpretrain.schema.shardset import LoadedShard, ShardSet
+from smartpretrain.schema.shardset import LoadedShard
+from smartpretrain.schema.storage.cache import ShardCache, cached
 from smartpretrain.schema.versioning import SchemaVersionError
 from smartpretrain.train.data.sample_split import consumer_positions
+from smartpretrain.train.data.verified import (
+    VerifiedMembers,
+    file_identity,
+    first_positions,
+    identity_tag,
+    local_file,
+)
 from torch.utils.data import IterableDataset, get_worker_info
 
 
@@ -50,20 +60,26 @@ class ScenarioDataset(IterableDataset):
     `shuffle`: a seeded order per epoch (`set_epoch`): shards permuted, then each consumer's block permuted within
     windows of `shuffle_buffer` samples. `skip_corrupt`: a sample or shard that fails its check or does not decode
     is skipped and counted in `skipped` (per process) instead of raising ShardError. `transform` maps each
-    Scenario before it is yielded (in the worker).
+    Scenario before it is yielded (in the worker). `cache_dir` / `cache_limit` (bytes, or "20GB"): keep remote
+    shards on local disk, shared by the machine's processes (schema/storage/cache.py); each is then fetched whole
+    once instead of by range reads.
     """
 
     def __init__(self, sources: str | list[str], *, shuffle: bool = False, seed: int = 0, shuffle_buffer: int = 256,
                  rank: int | None = None, world_size: int | None = None, verify: bool = True,
-                 skip_corrupt: bool = False, transform: Callable[[Scenario], Any] | None = None) -> None:
+                 skip_corrupt: bool = False, transform: Callable[[Scenario], Any] | None = None,
+                 cache_dir: str | Path | None = None, cache_limit: int | str | None = None) -> None:
         super().__init__()
         sources = [sources] if isinstance(sources, str) else list(sources)
         if not sources:
             raise ValueError("ScenarioDataset needs at least one shard set")
-        self.sets = [shard_set for source in sources for shard_set in ShardSet.resolve(source)]
+        cache = ShardCache(cache_dir, cache_limit) if cache_dir is not None else None
+        self.sets = [cached(shard_set, cache) for found in resolve_distinct(sources) for shard_set in found]
         warn_if_mixed(self.sets)
         self._shards = [(s, i) for s, shard_set in enumerate(self.sets) for i in range(len(shard_set.entries))]
         self.counts = [self.sets[s].counts[i] for s, i in self._shards]
+        self._first = first_positions(self.counts)
+        self._verified = VerifiedMembers(sum(self.counts))  # shared with the workers (verified.py)
         self.shuffle, self.seed, self.shuffle_buffer = shuffle, int(seed), int(shuffle_buffer)
         self.verify, self.skip_corrupt, self.transform = verify, skip_corrupt, transform
         self.rank = _layout(rank, "RANK", lambda: torch.distributed.get_rank(), 0)
@@ -97,19 +113,20 @@ class ScenarioDataset(IterableDataset):
         spans = self._spans(shard_ids, members)
         # Loaded spans kept while their members may still come (a shuffle window spans a few shards).
         keep = 2 + self.shuffle_buffer // max(1, min((c for c in self.counts if c), default=1)) if self.shuffle else 1
-        cache: OrderedDict[int, LoadedShard | None] = OrderedDict()
+        cache: OrderedDict[int, tuple[LoadedShard | None, int]] = OrderedDict()
         for shard_id, member in zip(shard_ids.tolist(), members.tolist()):
             first, stop = spans[shard_id]
             if shard_id not in cache:
                 cache[shard_id] = self._load(shard_id, first, stop)
                 while len(cache) > keep:
                     cache.popitem(last=False)
-            loaded = cache[shard_id]
+            loaded, tag = cache[shard_id]
             if loaded is None:  # a shard that could not be read or checked, skipped
                 self.skipped += 1
                 continue
             try:
-                scenario = decode(loaded.blob(member - first), writable=True)
+                blob = self._verified.blob(loaded, self._first[shard_id] + member, member - first, tag)
+                scenario = decode(blob, writable=True)
             except (DecodeError, SchemaVersionError) as exc:
                 error = ShardError(f"{loaded.where}: sample {loaded.members[member - first][0]}: {exc}")
                 if not self.skip_corrupt:
@@ -127,11 +144,21 @@ class ScenarioDataset(IterableDataset):
             spans[shard_id] = (int(mine.min()), int(mine.max()) + 1)
         return spans
 
-    def _load(self, shard_id: int, first: int, stop: int) -> LoadedShard | None:
+    def _load(self, shard_id: int, first: int, stop: int) -> tuple[LoadedShard | None, int]:
+        """(members first..stop-1 of a shard, the identity tag of its file: verified.py). A shard on local disk (or
+        in the cache) is mapped and its members taken from the map (no copy); a remote one is range-read."""
         set_index, shard = self._shards[shard_id]
+        shard_set = self.sets[set_index]
+        path = local_file(shard_set, shard)
+        before = file_identity(path)
         try:
-            return self.sets[set_index].load_span(shard, first, stop, self.verify)
+            if path is None:
+                return shard_set.load_span(shard, first, stop, self.verify), 0
+            whole = shard_set.load(shard, self.verify)
+            span = LoadedShard(whole.where, whole.data, whole.members[first:stop],
+                               None if whole.digests is None else whole.digests[first:stop])
+            return span, identity_tag(before, file_identity(path))
         except ShardError:
             if not self.skip_corrupt:
                 raise
-            return None
+            return None, 0

@@ -15,7 +15,11 @@ to train on, whether to go on and whether a rank hit a data error, so they skip 
 stay on the same batch index and stop together.
 
 Exact resume. A checkpoint holds the weights (EMA included), optimizer, scheduler, and EVERY rank's stream
-position and sample count (gathered to rank 0; each rank restores its own), plus the skip records so far. The
+position and sample count (gathered to rank 0; each rank restores its own), plus the skip records so far.
+Resumed on another world size, every rank restores the saving ranks' positions together (stream.py: the same
+global order goes on, no scenario twice in the epoch) and the run keeps its step schedule (total and warm-up
+steps, so the learning-rate schedule goes on unbroken; a step then takes world_size x batch_size scenarios, so
+the epochs the run covers by its last step scale with the world size). The
 random numbers are not carried as a saved generator state: that was one draw off mid-epoch, because DataLoader
 draws a base seed from torch's global generator whenever an iterator is made, and a resumed run makes its
 iterator after restoring the state (so the resumed step 3 of a HiVT run, dropout on, differed from the

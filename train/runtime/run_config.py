@@ -88,6 +88,13 @@ class RunConfig:
     workers: int = option(2, help="DataLoader worker processes per rank.", group="data")
     shuffle_buffer: int = option(64, help="Samples shuffled together within the epoch order.", group="data")
     skip_corrupt: bool = option(False, help="Skip and count corrupt samples.", group="data")
+    cache_dir: str | None = option(
+        None, help="Keep shards read from http/s3/gs in this local folder (verified, shared by the ranks and workers "
+        "of a machine, least recently used evicted over --cache-limit): later epochs read no byte from the "
+        "server.", group="data")
+    cache_limit: str | None = option(
+        None, help="Size limit of --cache-dir, e.g. 20GB or 512MiB (default: no limit). Size it to the remote sets "
+        "to never read a shard twice.", group="data")
     checkpoint_every: int = option(500, help="Checkpoint every N steps (and at the end).", group="runtime")
     log_every: int = option(10, help="Log a metrics row every N steps.", group="runtime")
     device: str = option("auto", help="auto (GPU if any), cpu or cuda.", group="runtime")

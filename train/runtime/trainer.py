@@ -65,17 +65,23 @@ class Trainer:
         stream.yield_skips = True  # one item per stream position (loop.py's docstring)
         self.items = objective.items(stream)
         self.per_source = SourceTally(run_sources(stream))  # tcl/<dataset>, ... (runtime/per_source.py)
-        self.per_epoch, self.total_steps, self.warmup = schedule_length(stream, settings)
-        self.optimizer, self.scheduler, self.decay = build_optimizer(
-            [self.model], lr=settings.lr, weight_decay=settings.weight_decay, total_steps=self.total_steps,
-            warmup_steps=self.warmup, warmup_start_lr=settings.warmup_start_lr, final_lr=settings.final_lr,
-            final_weight_decay=settings.final_weight_decay, fused=layout.device.type == "cuda")
+        self.per_epoch, total_steps, warmup = schedule_length(stream, settings)
+        self._schedule(total_steps, warmup)
         self.steps_done, self.epoch, self.samples_before = 0, 0, 0
         self.restored: dict[str, Any] = {}
         self.last: dict[str, float] = {}
         self.unlogged: dict[str, torch.Tensor] | None = None  # losses of the last step when it logged no row
         self.done_here = 0
         self.stop_after_steps: int | None = None
+
+    def _schedule(self, total_steps: int, warmup: int) -> None:
+        """The optimizer and its schedules over `total_steps` (a resume on another world size keeps the run's)."""
+        settings = self.settings
+        self.total_steps, self.warmup = total_steps, warmup
+        self.optimizer, self.scheduler, self.decay = build_optimizer(
+            [self.model], lr=settings.lr, weight_decay=settings.weight_decay, total_steps=total_steps,
+            warmup_steps=warmup, warmup_start_lr=settings.warmup_start_lr, final_lr=settings.final_lr,
+            final_weight_decay=settings.final_weight_decay, fused=self.layout.device.type == "cuda")
 
     def say(self, message: str) -> None:
         if self.layout.is_main:
@@ -100,15 +106,23 @@ class Trainer:
 
     def _load(self, resume: Any) -> None:
         state = load_checkpoint(resume, warn=self.warn)
+        ranks = state.get("ranks")
+        elastic = ranks is not None and len(ranks) != self.layout.world_size
+        if elastic:  # the run's step schedule, kept (loop.py's docstring: elastic resume)
+            planned = state.get("schedule") or self.run.read_config()
+            self._schedule(int(planned["total_steps"]), int(planned["warmup_steps"]))
         self.model.load_state_dict(state["model"])
         self.optimizer.load_state_dict(state["optimizer"])
         self.scheduler.load_state_dict(state["scheduler"])
         self.precision.load_state_dict(state.get("grad_scaler", {}))
-        ranks = state.get("ranks")
-        if ranks is not None and len(ranks) != self.layout.world_size:
-            raise RunFolderError(f"{resume}: saved by {len(ranks)} ranks, this run has {self.layout.world_size}")
-        own = ranks[self.layout.rank] if ranks is not None else {"stream": state["stream"], "samples": state["samples"]}
-        self.stream.load_state_dict(own["stream"])
+        if elastic:  # every saving rank's position together; the per-rank count restarts from their mean
+            self.stream.load_state_dict([r["stream"] for r in ranks])
+            own = {"stream": ranks[0]["stream"],
+                   "samples": sum(int(r["samples"]) for r in ranks) // self.layout.world_size}
+        else:
+            own = ranks[self.layout.rank] if ranks is not None else {"stream": state["stream"],
+                                                                      "samples": state["samples"]}
+            self.stream.load_state_dict(own["stream"])
         self.steps_done, self.epoch = int(state["step"]), int(own["stream"]["epoch"])
         self.samples_before = int(own["samples"])
         self.restored = state if self.layout.is_main else {}
@@ -273,7 +287,8 @@ class Trainer:
             self.run.save_checkpoint({
                 "model": self.model.state_dict(), "optimizer": self.optimizer.state_dict(),
                 "scheduler": self.scheduler.state_dict(), "grad_scaler": self.precision.state_dict(),
-                "stream": own["stream"], "samples": self.samples, "ranks": ranks, **records,
+                "stream": own["stream"], "samples": self.samples, "ranks": ranks,
+                "schedule": {"total_steps": self.total_steps, "warmup_steps": self.warmup}, **records,
                 **self.checkpoint_extra}, self.steps_done)
 
     def finish(self) -> dict[str, Any]:
