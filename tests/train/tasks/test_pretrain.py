@@ -82,7 +82,9 @@ def test_resume_continues_exactly_with_workers(shards: str, tmp_path: Path) -> N
     split = tmp_path / "split"
     first = pretrain(config(shards, split), stop_after_steps=2, progress=False)
     assert first["steps"] == 2 and not first["finished"]
-    assert load_checkpoint(split)["stream"] == {"epoch": 0, "consumed": 8, "seed": 5, "world_size": 1}
+    assert load_checkpoint(split)["stream"] == {
+        "epoch": 0, "consumed": 8, "seed": 5, "world_size": 1, "rank": 0, "done": []
+    }
     resumed = dict(config(shards, split).__dict__, workers=2)
     second = pretrain(PretrainConfig(**resumed), resume=split, progress=False)
     assert second["steps"] == 6 and second["finished"]
