@@ -1,11 +1,10 @@
 """Forecast-MAE's inputs from a Scenario: the whole scene in the focal agent's frame at the current step.
 
 Decisions (the official extractor is for AV2 only; these keep its meaning on every dataset and window):
-- History = steps current_step-H+1 .. current_step; steps before 0 count as unobserved. Agents observed at least
-  once in it are kept, in source row order (the window's leak rule, base.py), if their last observed history
-  position lies within `radius` of the frame origin (the official 150 m around the focal agent); the frame agent
-  is always kept. The official extractor also drops agents more than 5 m from every lane; only under
-  parity=official here (below).
+- History and agents: agent_history.py (the H steps ending at the current step; agents observed at least once in
+  them, in source row order), kept if their last observed history position lies within `radius` of the frame
+  origin (the official 150 m around the focal agent); the frame agent is always kept. The official extractor also
+  drops agents more than 5 m from every lane; only under parity=official here (below). Labels: future_targets.py.
 - Frame agent ("focal"), chosen from steps <= current_step only: the schema's focal track if it is observed at the
   current step (AV2 and AV1 downstream samples, and any window where it is observed at its last step); else the ego
   if observed at the current step (WOMD has no focal track); else the agent observed at the current step with the
@@ -41,17 +40,18 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 import torch
 from smartpretrain.schema import AgentType, FieldSource, Scenario
+from smartpretrain.train.backbones.agent_history import AgentHistory
 from smartpretrain.train.backbones.forecast_mae.lanes import lane_pieces, official_lanes
+from smartpretrain.train.backbones.future_targets import FutureTargets
+from smartpretrain.train.backbones.scene_batch import SceneBatch, SceneSample
 from smartpretrain.train.backbones.tensor_fields import TensorFields
 from smartpretrain.train.frames import to_agent_frame
 
-AGENT_FIELDS = ("x", "speed_diff", "valid", "positions", "center", "angle", "agent_type", "focal", "origin",
-                "frame_heading", "current_valid", "y", "y_valid", "future_ok")
-LANE_FIELDS = ("lane_points", "lane_point_valid", "lane_center", "lane_angle")
 LABEL_FIELDS = ("y", "y_valid", "future_ok")
 MIN_FRAME_DISPLACEMENT_M = 1e-3
 OFFICIAL_LANE_DISTANCE_M = 5.0  # parity=official: agents farther than this from every lane point are dropped
@@ -88,25 +88,18 @@ class ForecastMAETensors(TensorFields):
     lane_angle: torch.Tensor  # float32 [M]
 
 
+@dataclass(eq=False)
+class ForecastMAESample(ForecastMAETensors, SceneSample):
+    """One featurized scene (CPU tensors)."""
+
 
 @dataclass(eq=False)
-class ForecastMAESample(ForecastMAETensors):
-    scenario_id: str
-
-
-@dataclass(eq=False)
-class ForecastMAEBatch(ForecastMAETensors):
+class ForecastMAEBatch(ForecastMAETensors, SceneBatch):
     """Samples concatenated: agents and lanes flat, with the scene of each row."""
 
-    scenario_ids: list[str]
-    agent_batch: torch.Tensor  # int64 [N]
     lane_batch: torch.Tensor  # int64 [M]
 
-    @property
-    def num_scenes(self) -> int:
-        return len(self.scenario_ids)
-
-
+    scene_of_rows: ClassVar[dict[str, str]] = {"agent_batch": "track_id", "lane_batch": "lane_points"}
 
 
 def choose_focal(scenario: Scenario, rows: np.ndarray, valid: np.ndarray) -> int:
@@ -125,12 +118,13 @@ def choose_focal(scenario: Scenario, rows: np.ndarray, valid: np.ndarray) -> int
     return int(latest[np.argmax(seen[latest])])
 
 
-def _frame_heading(scenario: Scenario, row: int, steps: np.ndarray, valid: np.ndarray, xy: np.ndarray) -> float:
-    """The frame agent's heading at its last observed step (module doc); `xy` [H, 2] its scene positions."""
-    observed = np.flatnonzero(valid)
+def _frame_heading(history: AgentHistory, focal: int) -> float:
+    """The frame agent's heading at its last observed step (module doc)."""
+    observed = np.flatnonzero(history.valid[focal])
     last = observed[-1]
-    if scenario.heading_valid[row, steps[last]]:
-        return float(scenario.heading[row, steps[last]])
+    if history.heading_valid[focal, last]:
+        return float(history.headings[focal, last])
+    xy = history.positions[focal]
     for later, earlier in zip(observed[::-1][:-1], observed[::-1][1:]):
         d = xy[later] - xy[earlier]
         if np.hypot(d[0], d[1]) >= MIN_FRAME_DISPLACEMENT_M:
@@ -177,26 +171,20 @@ def near_lanes(centres: np.ndarray, lane_points: np.ndarray) -> np.ndarray:
     return nearest < OFFICIAL_LANE_DISTANCE_M
 
 
-def _agent_rows(scenario: Scenario, hist_valid: np.ndarray, steps: np.ndarray, inside: np.ndarray,
-                clipped: np.ndarray, radius: float, official: bool) -> tuple[np.ndarray, int, float]:
-    """(kept rows, index of the frame agent among them, frame heading): agents observed in the history (official:
-    at the current step) within `radius` of the frame origin, and the frame agent."""
-    rows = np.flatnonzero(hist_valid.any(axis=1))
-    if rows.size == 0:
+def _frame_agents(scenario: Scenario, history: AgentHistory, radius: float,
+                  official: bool) -> tuple[AgentHistory, int, float]:
+    """(kept agents, index of the frame agent among them, frame heading): agents observed in the history
+    (official: at the current step) within `radius` of the frame origin, and the frame agent."""
+    if history.num_agents == 0:
         raise ValueError(f"{scenario.scenario_id}: no agent is observed in the history")
-    valid = hist_valid[rows]
-    history_steps = valid.shape[1]
-    xy = np.zeros((rows.size, history_steps, 2))
-    xy[:, inside] = scenario.position[rows][:, steps[inside], :2]
-    focal = choose_focal(scenario, rows, valid)
-    frame_heading = _frame_heading(scenario, int(rows[focal]), clipped, valid[focal], xy[focal])
-    last = history_steps - 1 - np.argmax(valid[:, ::-1], axis=1)
-    centre_scene = xy[np.arange(rows.size), last]
+    focal = choose_focal(scenario, history.rows, history.valid)
+    frame_heading = _frame_heading(history, focal)
+    centre_scene = history.origin
     keep = np.hypot(*(centre_scene - centre_scene[focal]).T) <= radius
     if official:
-        keep &= valid[:, -1]
+        keep &= history.valid[:, -1]
     keep[focal] = True
-    return rows[keep], int(np.cumsum(keep)[focal] - 1), frame_heading
+    return history.take(np.flatnonzero(keep)), int(np.cumsum(keep)[focal] - 1), frame_heading
 
 
 def featurize(scenario: Scenario, history_steps: int, future_steps: int, radius: float, lane_points: int,
@@ -204,96 +192,71 @@ def featurize(scenario: Scenario, history_steps: int, future_steps: int, radius:
     """One scenario (window or downstream sample) → ForecastMAESample (module doc for every decision, `parity`
     too)."""
     official = parity == "official"
-    horizon = scenario.valid.shape[1]
-    current = scenario.current_step
-    steps = np.arange(current - history_steps + 1, current + 1)
-    inside = (steps >= 0) & (steps < horizon)
-    clipped = np.clip(steps, 0, max(horizon - 1, 0))
-    hist_valid = np.zeros((scenario.num_agents, history_steps), dtype=bool)
-    hist_valid[:, inside] = scenario.valid[:, steps[inside]]
-    rows, focal, frame_heading = _agent_rows(scenario, hist_valid, steps, inside, clipped, radius, official)
-
-    def agent_positions(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        valid = hist_valid[rows]
-        xy = np.zeros((rows.size, history_steps, 2))
-        xy[:, inside] = scenario.position[rows][:, steps[inside], :2]
-        last = history_steps - 1 - np.argmax(valid[:, ::-1], axis=1)
-        return valid, xy, last
-
-    valid, xy, last = agent_positions(rows)
-    frame_origin = xy[focal, last[focal]]
+    history, focal, frame_heading = _frame_agents(scenario, AgentHistory.of(scenario, history_steps), radius,
+                                                  official)
+    frame_origin = history.origin[focal]
     lanes = _lanes(scenario, frame_origin, frame_heading, radius, lane_points, lane_piece_m, official)
     if official:  # the 5 m agent-to-lane filter, then the focal agent first (the official order)
-        centres = to_agent_frame(xy[np.arange(rows.size), last][:, None], np.broadcast_to(frame_origin, (rows.size, 2)),
-                                 np.full(rows.size, frame_heading), np.float64)[:, 0]
+        n = history.num_agents
+        centres = to_agent_frame(history.origin[:, None], np.broadcast_to(frame_origin, (n, 2)),
+                                 np.full(n, frame_heading), np.float64)[:, 0]
         near = near_lanes(centres, lanes["points"])
         near[focal] = True
         others = np.flatnonzero(near)
-        rows = np.concatenate([rows[focal:focal + 1], rows[others[others != focal]]])
+        history = history.take(np.concatenate([[focal], others[others != focal]]))
         focal = 0
-        valid, xy, last = agent_positions(rows)
-    return _sample(scenario, rows, focal, valid, xy, last, frame_origin, frame_heading, steps, inside, clipped,
-                   future_steps, lanes, official)
+    return _sample(scenario, history, focal, frame_origin, frame_heading, future_steps, lanes, official)
 
 
-def _sample(scenario: Scenario, rows: np.ndarray, focal: int, valid: np.ndarray, xy: np.ndarray, last: np.ndarray,
-            frame_origin: np.ndarray, frame_heading: float, steps: np.ndarray, inside: np.ndarray,
-            clipped: np.ndarray, future_steps: int, lanes: dict[str, np.ndarray], official: bool) -> ForecastMAESample:
-    """The kept agents' features and labels in the focal frame (module doc)."""
-    n, history_steps = valid.shape
-    horizon, current = scenario.valid.shape[1], scenario.current_step
-    centre_scene = xy[np.arange(n), last]
-    headings = np.full(n, frame_heading)
-    positions = to_agent_frame(xy, np.broadcast_to(frame_origin, (n, 2)), headings, np.float64)
-    positions[~valid] = 0.0
-    both = valid[:, 1:] & valid[:, :-1]
-    disp = np.zeros_like(positions)
-    disp[:, 1:] = np.where(both[..., None], positions[:, 1:] - positions[:, :-1], 0.0)
-    speed = np.zeros((n, history_steps))
-    speed_ok = np.zeros((n, history_steps), dtype=bool)
-    speed[:, inside] = np.hypot(*scenario.velocity[rows][:, steps[inside]].transpose(2, 0, 1))
-    speed_ok[:, inside] = scenario.velocity_valid[rows][:, steps[inside]]
-    speed_ok &= valid
-    speed_diff = np.zeros((n, history_steps))
-    speed_diff[:, 1:] = np.where(speed_ok[:, 1:] & speed_ok[:, :-1], speed[:, 1:] - speed[:, :-1], 0.0)
-    center = positions[np.arange(n), last]
-    last_step = clipped[last]
-    heading_ok = scenario.heading_valid[rows, last_step]
-    angle = np.where(heading_ok, _wrap(scenario.heading[rows, last_step].astype(np.float64) - frame_heading), 0.0)
-    current_valid = valid[:, -1]
-
-    fsteps = np.arange(current + 1, current + 1 + future_steps)
-    f_inside = fsteps < horizon
-    y_valid = np.zeros((n, future_steps), dtype=bool)
-    future_xy = np.zeros((n, future_steps, 2))
-    if f_inside.any():
-        y_valid[:, f_inside] = scenario.valid[rows][:, fsteps[f_inside]]
-        future_xy[:, f_inside] = scenario.position[rows][:, fsteps[f_inside], :2]
-    y_valid &= current_valid[:, None]
-    types = scenario.agent_type[rows]
-    agent_class = _CLASS[np.clip(types.astype(np.int64), 0, _CLASS.size - 1)]
+def _trainable(scenario: Scenario, types: np.ndarray) -> np.ndarray:
+    """bool [n]: agents of a type the official recipe trains (module doc)."""
     trainable = ~np.isin(types, _STATIC_TYPES)
     if scenario.field_sources.get("agent_type", FieldSource.SOURCE) == FieldSource.SOURCE and \
             not (types == AgentType.UNKNOWN).all():
         trainable &= types != AgentType.UNKNOWN
+    return trainable
+
+
+def _sample(scenario: Scenario, history: AgentHistory, focal: int, frame_origin: np.ndarray, frame_heading: float,
+            future_steps: int, lanes: dict[str, np.ndarray], official: bool) -> ForecastMAESample:
+    """The kept agents' features and labels in the focal frame (module doc)."""
+    valid = history.valid
+    n, history_steps = valid.shape
+    centre_scene = history.origin
+    headings = np.full(n, frame_heading)
+    positions = to_agent_frame(history.positions, np.broadcast_to(frame_origin, (n, 2)), headings, np.float64)
+    positions[~valid] = 0.0
+    disp = np.zeros_like(positions)
+    disp[:, 1:] = np.where(history.both_observed()[:, 1:, None], positions[:, 1:] - positions[:, :-1], 0.0)
+    speed = np.hypot(*history.velocities.transpose(2, 0, 1)).astype(np.float64)
+    speed_ok = history.velocity_valid & valid
+    speed_diff = np.zeros((n, history_steps))
+    speed_diff[:, 1:] = np.where(speed_ok[:, 1:] & speed_ok[:, :-1], speed[:, 1:] - speed[:, :-1], 0.0)
+    angle = np.where(history.at_last(history.heading_valid),
+                     _wrap(history.at_last(history.headings) - frame_heading), 0.0)
+    current_valid = history.current_valid
+
+    future = FutureTargets.of(scenario, history, future_steps)
+    y_valid = future.valid & current_valid[:, None]
+    trainable = _trainable(scenario, history.agent_type)
     is_focal = np.zeros(n, dtype=bool)
     is_focal[focal] = True
     if official:  # the official extractor removes the future of the types it does not train
         y_valid &= (trainable | is_focal)[:, None]
-    y = to_agent_frame(future_xy, centre_scene, headings)
-    y[~y_valid] = 0.0
+    y = future.in_agent_frames(centre_scene, headings, y_valid)
     future_ok = y_valid.any(axis=1) & (trainable | is_focal)
+    agent_class = _CLASS[np.clip(history.agent_type.astype(np.int64), 0, _CLASS.size - 1)]
 
     def f32(a: np.ndarray) -> torch.Tensor:
         return torch.from_numpy(np.ascontiguousarray(a, dtype=np.float32))
 
     return ForecastMAESample(
         scenario_id=scenario.scenario_id,
-        track_id=[scenario.track_id[i] for i in rows],
+        track_id=history.track_id,
         x=f32(disp), speed_diff=f32(speed_diff), valid=torch.from_numpy(valid.copy()), positions=f32(positions),
-        center=f32(center), angle=f32(angle), agent_type=torch.from_numpy(agent_class),
+        center=f32(history.at_last(positions)), angle=f32(angle), agent_type=torch.from_numpy(agent_class),
         focal=torch.from_numpy(is_focal), origin=f32(centre_scene), frame_heading=f32(headings),
-        current_valid=torch.from_numpy(current_valid.copy()), y=f32(y), y_valid=torch.from_numpy(y_valid),
+        current_valid=torch.from_numpy(current_valid), y=f32(y), y_valid=torch.from_numpy(y_valid),
         future_ok=torch.from_numpy(future_ok), lane_points=f32(lanes["points"]),
         lane_point_valid=torch.from_numpy(lanes["valid"].copy()), lane_center=f32(lanes["center"]),
         lane_angle=f32(lanes["angle"]),
@@ -302,15 +265,4 @@ def _sample(scenario: Scenario, rows: np.ndarray, focal: int, valid: np.ndarray,
 
 def collate(samples: Sequence[ForecastMAESample]) -> ForecastMAEBatch:
     """Concatenate samples (same H, F and P) into one flat batch."""
-    if not samples:
-        raise ValueError("cannot collate an empty list of samples")
-    shapes = {(tuple(s.x.shape[1:]), tuple(s.y.shape[1:]), tuple(s.lane_points.shape[1:])) for s in samples}
-    if len(shapes) > 1:
-        raise ValueError(f"samples of one batch need the same history/future/lane lengths, got {sorted(shapes)}")
-    scenes = torch.arange(len(samples))
-    agents = torch.tensor([s.num_agents for s in samples])
-    lanes = torch.tensor([s.lane_points.shape[0] for s in samples])
-    cat = {name: torch.cat([getattr(s, name) for s in samples]) for name in AGENT_FIELDS + LANE_FIELDS}
-    return ForecastMAEBatch(
-        track_id=[tid for s in samples for tid in s.track_id], scenario_ids=[s.scenario_id for s in samples],
-        agent_batch=scenes.repeat_interleave(agents), lane_batch=scenes.repeat_interleave(lanes), **cat)
+    return ForecastMAEBatch.collate(samples)

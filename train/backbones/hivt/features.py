@@ -1,8 +1,8 @@
 """HiVT's inputs from a Scenario: per-agent displacement histories, agent frames, future labels and lane segments.
 
 Decisions (HiVT's own preprocessing is for AV1 only; these keep its meaning on every dataset):
-- History = steps current_step-H+1 .. current_step; steps before 0 count as unobserved. Agents observed at least
-  once in it are kept, in source row order (the window's leak rule, base.py).
+- History and agents: agent_history.py (the H steps ending at the current step; agents observed at least once in
+  them, in source row order); labels: future_targets.py.
 - Agent frame: origin = the agent's position at its last observed history step (the current step when valid),
   x axis = HiVT's rule: the direction from the second-last to the last observed history position. It reads steps
   <= the current step only, so it is causal on every dataset and the same for a train/val sample and a test
@@ -32,22 +32,21 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 import torch
 from smartpretrain.schema import FieldSource, PolylineType, Scenario, TurnDirection
+from smartpretrain.train.backbones.agent_history import AgentHistory
+from smartpretrain.train.backbones.future_targets import FutureTargets
+from smartpretrain.train.backbones.scene_batch import SceneBatch, SceneSample
 from smartpretrain.train.backbones.tensor_fields import TensorFields
-from smartpretrain.train.frames import to_agent_frame
 
-# Per-agent tensors ([N, ...]) and per-lane-segment tensors ([L, ...]) of a sample; a batch concatenates them.
-AGENT_FIELDS = ("x", "positions", "valid", "bos", "origin", "heading", "current_valid", "y", "y_valid", "agent_type")
 # The sample fields that hold the future: everything else must not change when the future is deleted (tests).
 LABEL_FIELDS = ("y", "y_valid")
 FRAME_HEADINGS = ("displacement", "native")
 # Shorter displacements are treated as none: above float32 resolution of coordinates within ~8 km of the origin.
 MIN_FRAME_DISPLACEMENT_M = 1e-3
-LANE_FIELDS = ("lane_positions", "lane_vectors", "lane_is_intersection", "lane_turn_direction",
-               "lane_traffic_control")
 
 
 @dataclass(eq=False)
@@ -72,20 +71,15 @@ class HiVTTensors(TensorFields):
     lane_traffic_control: torch.Tensor  # int64 [L] 0/1
 
 
-
 @dataclass(eq=False)
-class HiVTSample(HiVTTensors):
+class HiVTSample(HiVTTensors, SceneSample):
     """One featurized scene (CPU tensors)."""
 
-    scenario_id: str
-
 
 @dataclass(eq=False)
-class HiVTBatch(HiVTTensors):
+class HiVTBatch(HiVTTensors, SceneBatch):
     """Samples concatenated: agents flat across scenes (scene b owns rows agent_ptr[b]:agent_ptr[b+1])."""
 
-    scenario_ids: list[str]
-    agent_batch: torch.Tensor  # int64 [N] scene of each agent
     agent_ptr: torch.Tensor  # int64 [B+1]
     lane_batch: torch.Tensor  # int64 [L] scene of each lane segment
     # The most agents / lane segments of one scene, known on the host from the collate: the widths of the radius
@@ -93,21 +87,18 @@ class HiVTBatch(HiVTTensors):
     max_agents_per_scene: int | None = None
     max_lanes_per_scene: int | None = None
 
-    @property
-    def num_scenes(self) -> int:
-        return len(self.scenario_ids)
+    scene_of_rows: ClassVar[dict[str, str]] = {"agent_batch": "track_id", "lane_batch": "lane_positions"}
+    row_pointers: ClassVar[dict[str, str]] = {"agent_ptr": "track_id"}
 
 
-
-
-def _frame_headings(scenario: Scenario, rows: np.ndarray, steps: np.ndarray, valid: np.ndarray,
-                    positions: np.ndarray, last: np.ndarray, frame_heading: str) -> np.ndarray:
+def _frame_headings(history: AgentHistory, field_sources: dict[str, int], frame_heading: str) -> np.ndarray:
     """Heading of each kept agent's frame at its last observed history step (module doc)."""
     if frame_heading not in FRAME_HEADINGS:
         raise ValueError(f"frame_heading must be one of {FRAME_HEADINGS}, got {frame_heading!r}")
-    if frame_heading == "native" and scenario.field_sources.get("heading") == FieldSource.SOURCE:
-        return scenario.heading[rows, steps[last]].astype(np.float64)
+    if frame_heading == "native" and field_sources.get("heading") == FieldSource.SOURCE:
+        return history.at_last(history.headings)
     # HiVT's rule: the latest displacement between consecutive observed history steps (that has a direction).
+    valid, positions = history.valid, history.positions
     n, h = valid.shape
     steps_h = np.broadcast_to(np.arange(h), (n, h))
     seen = np.maximum.accumulate(np.where(valid, steps_h, -1), axis=1)
@@ -123,10 +114,8 @@ def _frame_headings(scenario: Scenario, rows: np.ndarray, steps: np.ndarray, val
         k = latest[has]
         heading[has] = np.arctan2(d[has, k, 1], d[has, k, 0])
     rest = np.flatnonzero(~has)
-    if rest.size:
-        step = steps[last[rest]]
-        usable = scenario.heading_valid[rows[rest], step]
-        heading[rest[usable]] = scenario.heading[rows[rest[usable]], step[usable]]
+    usable = history.at_last(history.heading_valid)[rest]
+    heading[rest[usable]] = history.at_last(history.headings)[rest[usable]]
     return heading
 
 
@@ -171,79 +160,38 @@ def _lane_segments(scenario: Scenario, centres: np.ndarray, radius: float,
 def featurize(scenario: Scenario, history_steps: int, future_steps: int, local_radius: float,
               lane_spacing_m: float | None = None, frame_heading: str = "displacement") -> HiVTSample:
     """One scenario (window or downstream sample) → HiVTSample (module doc for every decision)."""
-    horizon = scenario.valid.shape[1]
-    current = scenario.current_step
-    steps = np.arange(current - history_steps + 1, current + 1)
-    inside = (steps >= 0) & (steps < horizon)
-    hist_valid = np.zeros((scenario.num_agents, history_steps), dtype=bool)
-    hist_valid[:, inside] = scenario.valid[:, steps[inside]]
-    rows = np.flatnonzero(hist_valid.any(axis=1))
-    valid = hist_valid[rows]
-    n = rows.size
-
-    positions = np.zeros((n, history_steps, 2), dtype=np.float64)
-    positions[:, inside] = scenario.position[rows][:, steps[inside], :2]
-    positions[~valid] = 0.0
-    disp = np.zeros_like(positions)
-    both = valid[:, 1:] & valid[:, :-1]
-    disp[:, 1:] = np.where(both[..., None], positions[:, 1:] - positions[:, :-1], 0.0)
+    history = AgentHistory.of(scenario, history_steps)
+    valid = history.valid
     bos = valid.copy()
     bos[:, 1:] = valid[:, 1:] & ~valid[:, :-1]
+    origin = history.origin
+    heading = _frame_headings(history, scenario.field_sources, frame_heading)
+    current_valid = history.current_valid
 
-    last = history_steps - 1 - np.argmax(valid[:, ::-1], axis=1) if n else np.zeros(0, dtype=np.int64)
-    origin = positions[np.arange(n), last]
-    heading = _frame_headings(scenario, rows, np.clip(steps, 0, max(horizon - 1, 0)), valid, positions, last,
-                              frame_heading)
-    current_valid = valid[:, -1]
-
-    fsteps = np.arange(current + 1, current + 1 + future_steps)
-    f_inside = fsteps < horizon
-    y_valid = np.zeros((n, future_steps), dtype=bool)
-    future_xy = np.zeros((n, future_steps, 2), dtype=np.float32)
-    if f_inside.any():
-        y_valid[:, f_inside] = scenario.valid[rows][:, fsteps[f_inside]]
-        future_xy[:, f_inside] = scenario.position[rows][:, fsteps[f_inside], :2]
-    y_valid &= current_valid[:, None]
-    y = to_agent_frame(future_xy, origin, heading) if n else np.zeros((0, future_steps, 2), np.float32)
-    y[~y_valid] = 0.0
+    future = FutureTargets.of(scenario, history, future_steps)
+    y_valid = future.valid & current_valid[:, None]
+    y = future.in_agent_frames(origin, heading, y_valid, scene_dtype=np.float32)
 
     stride = 1 if not lane_spacing_m else max(1, int(round(lane_spacing_m / max(scenario.map_spacing_m, 1e-6))))
     lanes = _lane_segments(scenario, origin[current_valid], local_radius, stride)
     return HiVTSample(
         scenario_id=scenario.scenario_id,
-        track_id=[scenario.track_id[i] for i in rows],
-        x=torch.from_numpy(disp.astype(np.float32)),
-        positions=torch.from_numpy(positions.astype(np.float32)),
+        track_id=history.track_id,
+        x=torch.from_numpy(history.motion().astype(np.float32)),
+        positions=torch.from_numpy(history.positions.astype(np.float32)),
         valid=torch.from_numpy(valid),
         bos=torch.from_numpy(bos),
         origin=torch.from_numpy(origin.astype(np.float32)),
         heading=torch.from_numpy(heading.astype(np.float32)),
-        current_valid=torch.from_numpy(current_valid.copy()),
-        y=torch.from_numpy(y.astype(np.float32)),
+        current_valid=torch.from_numpy(current_valid),
+        y=torch.from_numpy(y),
         y_valid=torch.from_numpy(y_valid),
-        agent_type=torch.from_numpy(scenario.agent_type[rows].astype(np.int64)),
+        agent_type=torch.from_numpy(history.agent_type.astype(np.int64)),
         **{name: torch.from_numpy(value) for name, value in lanes.items()},
     )
 
 
 def collate(samples: Sequence[HiVTSample]) -> HiVTBatch:
     """Concatenate samples (same H and F) into one flat batch with per-scene offsets."""
-    if not samples:
-        raise ValueError("cannot collate an empty list of samples")
-    shapes = {tuple(s.x.shape[1:]) + tuple(s.y.shape[1:]) for s in samples}
-    if len(shapes) > 1:
-        raise ValueError(f"samples of one batch need the same history/future lengths, got {sorted(shapes)}")
-    agents = torch.tensor([s.num_agents for s in samples], dtype=torch.long)
-    lanes = torch.tensor([s.lane_positions.shape[0] for s in samples], dtype=torch.long)
-    scenes = torch.arange(len(samples))
-    cat = {name: torch.cat([getattr(s, name) for s in samples]) for name in AGENT_FIELDS + LANE_FIELDS}
-    return HiVTBatch(
-        track_id=[tid for s in samples for tid in s.track_id],
-        scenario_ids=[s.scenario_id for s in samples],
-        agent_batch=scenes.repeat_interleave(agents),
-        agent_ptr=torch.cat([torch.zeros(1, dtype=torch.long), agents.cumsum(0)]),
-        lane_batch=scenes.repeat_interleave(lanes),
-        max_agents_per_scene=int(agents.max()),
-        max_lanes_per_scene=int(lanes.max()),
-        **cat,
-    )
+    return HiVTBatch.collate(samples, max_agents_per_scene=max((s.num_agents for s in samples), default=0),
+                             max_lanes_per_scene=max((len(s.lane_positions) for s in samples), default=0))

@@ -1,8 +1,8 @@
 """HPNet's inputs from a Scenario: per-step agent states, the lanes around the history, and the future labels.
 
 Decisions (HPNet's own preprocessing is for AV1 only; these keep its meaning on every dataset):
-- History = steps current_step-H+1 .. current_step; steps before 0 count as unobserved. Agents observed at least
-  once in it are kept, in source row order (the window's leak rule, base.py).
+- History and agents: agent_history.py (the H steps ending at the current step; agents observed at least once in
+  them, in source row order); labels: future_targets.py.
 - Per step, as the official features: the position, the length of the motion p[t] - p[t-1] (zero unless both steps
   are observed) and a heading, the frame of every prediction made at that step. The official heading is the
   direction of that motion (zero where it has none, which ties a parked car's frame to the scene's axes); here it
@@ -38,19 +38,17 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 import torch
 from smartpretrain.schema import PolylineType, Scenario, TurnDirection
+from smartpretrain.train.backbones.agent_history import AgentHistory
+from smartpretrain.train.backbones.future_targets import FutureTargets
 from smartpretrain.train.backbones.hpnet.lanes import lane_graph, lanes_in_box, lanes_near
+from smartpretrain.train.backbones.scene_batch import SceneBatch, SceneSample
 from smartpretrain.train.backbones.tensor_fields import TensorFields
-from smartpretrain.train.frames import to_agent_frame
 
-# Per-agent tensors ([N, ...]), per-lane ([L, ...]), per-centreline-segment ([C, ...]), per-lane-edge ([E, ...]).
-AGENT_FIELDS = ("positions", "valid", "motion_length", "step_heading", "origin", "heading", "current_valid",
-                "future", "future_valid", "y", "y_valid")
-LANE_FIELDS = ("lane_position", "lane_heading", "lane_attributes")
-SEGMENT_FIELDS = ("segment_position", "segment_heading", "segment_length")
 # The sample fields that hold the future: everything else must not change when the future is deleted (tests).
 LABEL_FIELDS = ("future", "future_valid", "y", "y_valid")
 # Shorter motions have no direction (float32 resolution of coordinates within a few km of the origin).
@@ -86,41 +84,28 @@ class HPNetTensors(TensorFields):
     lane_edge_type: torch.Tensor  # int64 [E] 0 adjacent, 1 predecessor, 2 successor
 
 
-
 @dataclass(eq=False)
-class HPNetSample(HPNetTensors):
+class HPNetSample(HPNetTensors, SceneSample):
     """One featurized scene (CPU tensors)."""
 
-    scenario_id: str
-
 
 @dataclass(eq=False)
-class HPNetBatch(HPNetTensors):
+class HPNetBatch(HPNetTensors, SceneBatch):
     """Samples concatenated: agents flat across scenes (scene b owns rows agent_ptr[b]:agent_ptr[b+1]); lane
     indices (`segment_lane`, `lane_edge_index`) shifted to the batch's lane rows."""
 
-    scenario_ids: list[str]
-    agent_batch: torch.Tensor  # int64 [N] scene of each agent
     agent_ptr: torch.Tensor  # int64 [B+1]
     lane_batch: torch.Tensor  # int64 [L] scene of each lane
 
-    @property
-    def num_scenes(self) -> int:
-        return len(self.scenario_ids)
+    scene_of_rows: ClassVar[dict[str, str]] = {"agent_batch": "track_id", "lane_batch": "lane_position"}
+    row_pointers: ClassVar[dict[str, str]] = {"agent_ptr": "track_id"}
+    row_indices: ClassVar[dict[str, tuple[str, int]]] = {"segment_lane": ("lane_position", 0),
+                                                         "lane_edge_index": ("lane_position", 1)}
 
 
-
-
-def both_steps(valid: np.ndarray) -> np.ndarray:
-    """Bool [N, H]: the step and its predecessor are observed (never at step 0): where a step has a motion."""
-    both = np.zeros_like(valid)
-    both[:, 1:] = valid[:, 1:] & valid[:, :-1]
-    return both
-
-
-def step_headings(scenario: Scenario, rows: np.ndarray, steps: np.ndarray, inside: np.ndarray,
-                  valid: np.ndarray, positions: np.ndarray) -> np.ndarray:
+def step_headings(history: AgentHistory) -> np.ndarray:
     """Heading [N, H] of every kept agent's frame at each history step (module doc), from steps <= it only."""
+    valid, positions = history.valid, history.positions
     n, h = valid.shape
     steps_h = np.broadcast_to(np.arange(h), (n, h))
     seen = np.maximum.accumulate(np.where(valid, steps_h, -1), axis=1)
@@ -135,12 +120,8 @@ def step_headings(scenario: Scenario, rows: np.ndarray, steps: np.ndarray, insid
     rr, ss = np.nonzero(has)
     k = latest[rr, ss]
     heading[rr, ss] = np.arctan2(d[rr, k, 1], d[rr, k, 0])
-    native = np.zeros((n, h), dtype=bool)
-    value = np.zeros((n, h), dtype=np.float64)
-    native[:, inside] = scenario.heading_valid[rows][:, steps[inside]]
-    value[:, inside] = scenario.heading[rows][:, steps[inside]]
-    fallback = ~has & native
-    heading[fallback] = value[fallback]
+    fallback = ~has & history.heading_valid
+    heading[fallback] = history.headings[fallback]
     heading[~valid] = 0.0
     return heading
 
@@ -204,58 +185,38 @@ def featurize(scenario: Scenario, history_steps: int, future_steps: int, map_rad
               num_hops: int, parity: str = "project") -> HPNetSample:
     """One scenario (window or downstream sample) → HPNetSample (module doc for every decision, `parity` too)."""
     official = parity == "official"
-    horizon = scenario.valid.shape[1]
-    current = scenario.current_step
-    steps = np.arange(current - history_steps + 1, current + 1)
-    inside = (steps >= 0) & (steps < horizon)
-    hist_valid = np.zeros((scenario.num_agents, history_steps), dtype=bool)
-    hist_valid[:, inside] = scenario.valid[:, steps[inside]]
-    rows = np.flatnonzero(hist_valid.any(axis=1))
+    history = AgentHistory.of(scenario, history_steps)
     if official:
-        rows = rows[first_appearance_order(hist_valid[rows])]
-    valid = hist_valid[rows]
-    n = rows.size
-
-    positions = np.zeros((n, history_steps, 2), dtype=np.float64)
-    positions[:, inside] = scenario.position[rows][:, steps[inside], :2]
-    positions[~valid] = 0.0
-    motion = np.where(both_steps(valid)[..., None], positions - np.roll(positions, 1, axis=1), 0.0)
+        history = history.take(first_appearance_order(history.valid))
+    valid, positions = history.valid, history.positions
+    motion = history.motion()
     if official:
-        heading_steps = official_step_headings(both_steps(valid), motion)
+        heading_steps = official_step_headings(history.both_observed(), motion)
     else:
-        heading_steps = step_headings(scenario, rows, steps, inside, valid, positions)
+        heading_steps = step_headings(history)
 
-    last = history_steps - 1 - np.argmax(valid[:, ::-1], axis=1) if n else np.zeros(0, dtype=np.int64)
-    origin = positions[np.arange(n), last]
-    heading = heading_steps[np.arange(n), last]
-    current_valid = valid[:, -1]
+    origin = history.origin
+    heading = history.at_last(heading_steps)
+    current_valid = history.current_valid
 
-    fsteps = np.arange(current + 1, current + 1 + future_steps)
-    f_inside = fsteps < horizon
-    future_valid = np.zeros((n, future_steps), dtype=bool)
-    future = np.zeros((n, future_steps, 2), dtype=np.float64)
-    if f_inside.any():
-        future_valid[:, f_inside] = scenario.valid[rows][:, fsteps[f_inside]]
-        future[:, f_inside] = scenario.position[rows][:, fsteps[f_inside], :2]
-    future[~future_valid] = 0.0
-    y_valid = future_valid & current_valid[:, None]
-    y = to_agent_frame(future, origin, heading) if n else np.zeros((0, future_steps, 2), np.float32)
-    y[~y_valid] = 0.0
+    future = FutureTargets.of(scenario, history, future_steps)
+    y_valid = future.valid & current_valid[:, None]
+    y = future.in_agent_frames(origin, heading, y_valid)
 
     lanes = lane_tokens(scenario, positions[valid], map_radius, num_hops, official_crop=official)
     return HPNetSample(
         scenario_id=scenario.scenario_id,
-        track_id=[scenario.track_id[i] for i in rows],
+        track_id=history.track_id,
         positions=torch.from_numpy(positions.astype(np.float32)),
         valid=torch.from_numpy(valid),
         motion_length=torch.from_numpy(np.hypot(motion[..., 0], motion[..., 1]).astype(np.float32)),
         step_heading=torch.from_numpy(heading_steps.astype(np.float32)),
         origin=torch.from_numpy(origin.astype(np.float32)),
         heading=torch.from_numpy(heading.astype(np.float32)),
-        current_valid=torch.from_numpy(current_valid.copy()),
-        future=torch.from_numpy(future.astype(np.float32)),
-        future_valid=torch.from_numpy(future_valid),
-        y=torch.from_numpy(y.astype(np.float32)),
+        current_valid=torch.from_numpy(current_valid),
+        future=torch.from_numpy(future.positions.astype(np.float32)),
+        future_valid=torch.from_numpy(future.valid),
+        y=torch.from_numpy(y),
         y_valid=torch.from_numpy(y_valid),
         **{name: torch.from_numpy(value) for name, value in lanes.items()},
     )
@@ -263,24 +224,4 @@ def featurize(scenario: Scenario, history_steps: int, future_steps: int, map_rad
 
 def collate(samples: Sequence[HPNetSample]) -> HPNetBatch:
     """Concatenate samples (same H and F) into one flat batch, lane indices shifted per scene."""
-    if not samples:
-        raise ValueError("cannot collate an empty list of samples")
-    shapes = {(s.positions.shape[1], s.future.shape[1]) for s in samples}
-    if len(shapes) > 1:
-        raise ValueError(f"samples of one batch need the same history/future lengths, got {sorted(shapes)}")
-    agents = torch.tensor([s.num_agents for s in samples], dtype=torch.long)
-    lanes = torch.tensor([s.lane_position.shape[0] for s in samples], dtype=torch.long)
-    lane_start = torch.cat([torch.zeros(1, dtype=torch.long), lanes.cumsum(0)[:-1]])
-    scenes = torch.arange(len(samples))
-    cat = {name: torch.cat([getattr(s, name) for s in samples])
-           for name in AGENT_FIELDS + LANE_FIELDS + SEGMENT_FIELDS + ("lane_edge_hop", "lane_edge_type")}
-    return HPNetBatch(
-        track_id=[tid for s in samples for tid in s.track_id],
-        scenario_ids=[s.scenario_id for s in samples],
-        agent_batch=scenes.repeat_interleave(agents),
-        agent_ptr=torch.cat([torch.zeros(1, dtype=torch.long), agents.cumsum(0)]),
-        lane_batch=scenes.repeat_interleave(lanes),
-        segment_lane=torch.cat([s.segment_lane + start for s, start in zip(samples, lane_start)]),
-        lane_edge_index=torch.cat([s.lane_edge_index + start for s, start in zip(samples, lane_start)], dim=1),
-        **cat,
-    )
+    return HPNetBatch.collate(samples)

@@ -1,9 +1,8 @@
 """QCNet's inputs from a Scenario: per-step agent states, each agent's frame, future labels and the map polygons.
 
 Decisions (QCNet's preprocessing is for AV2; these keep its meaning on every dataset):
-- History = steps current_step-H+1 .. current_step; steps before 0 are unobserved. Agents observed at least once
-  in it are kept, in source row order (the window's leak rule, base.py). Nothing after the current step is read
-  except the labels (`y`, `y_valid`).
+- History and agents: agent_history.py (the H steps ending at the current step; agents observed at least once in
+  them, in source row order); labels (`y`, `y_valid`): future_targets.py, the only reader of later steps.
 - Headings: QCNet reads a heading at every step (its relative encodings are all taken against headings). Where
   the schema has none at an observed step (`heading_valid` False: AV1 before a track first moves), the nearest
   history step's heading that exists is used (held forward, then back from the first one; all inside the
@@ -30,20 +29,19 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 import torch
 from smartpretrain.schema import Scenario
+from smartpretrain.train.backbones.agent_history import AgentHistory
+from smartpretrain.train.backbones.future_targets import FutureTargets
 from smartpretrain.train.backbones.parity import DEFAULT_PARITY
 from smartpretrain.train.backbones.qcnet.polygons import map_polygons
 from smartpretrain.train.backbones.qcnet.vocabulary import vocabulary
+from smartpretrain.train.backbones.scene_batch import SceneBatch, SceneSample
 from smartpretrain.train.backbones.tensor_fields import TensorFields
-from smartpretrain.train.frames import to_agent_frame
 
-AGENT_FIELDS = ("positions", "headings", "velocities", "valid", "step_valid", "agent_type", "origin", "heading",
-                "current_valid", "y", "y_valid")
-POLYGON_FIELDS = ("pl_position", "pl_orientation", "pl_type", "pl_intersection")
-POINT_FIELDS = ("pt_position", "pt_orientation", "pt_magnitude", "pt_type", "pt_side")
 LABEL_FIELDS = ("y", "y_valid")
 MIN_DISPLACEMENT_M = 1e-3
 
@@ -78,26 +76,22 @@ class QCNetTensors(TensorFields):
     pl_edge_type: torch.Tensor  # int64 [E]
 
 
+@dataclass(eq=False)
+class QCNetSample(QCNetTensors, SceneSample):
+    """One featurized scene (CPU tensors)."""
+
 
 @dataclass(eq=False)
-class QCNetSample(QCNetTensors):
-    scenario_id: str
-
-
-@dataclass(eq=False)
-class QCNetBatch(QCNetTensors):
+class QCNetBatch(QCNetTensors, SceneBatch):
     """Samples concatenated; scene b owns agent rows agent_ptr[b]:agent_ptr[b+1]; index fields are offset."""
 
-    scenario_ids: list[str]
-    agent_batch: torch.Tensor  # int64 [N]
     agent_ptr: torch.Tensor  # int64 [B+1]
     pl_batch: torch.Tensor  # int64 [L]
 
-    @property
-    def num_scenes(self) -> int:
-        return len(self.scenario_ids)
-
-
+    scene_of_rows: ClassVar[dict[str, str]] = {"agent_batch": "track_id", "pl_batch": "pl_position"}
+    row_pointers: ClassVar[dict[str, str]] = {"agent_ptr": "track_id"}
+    row_indices: ClassVar[dict[str, tuple[str, int]]] = {"pt_polygon": ("pl_position", 0),
+                                                         "pl_edge_index": ("pl_position", 1)}
 
 
 def _fill_headings(heading: np.ndarray, has: np.ndarray, positions: np.ndarray, valid: np.ndarray) -> np.ndarray:
@@ -128,65 +122,31 @@ def featurize(scenario: Scenario, history_steps: int, future_steps: int,
               max_boundary_offset_m: float = 5.0, parity: str = DEFAULT_PARITY) -> QCNetSample:
     """One scenario (window or downstream sample) → QCNetSample (module doc)."""
     codes = vocabulary(parity)
-    horizon = scenario.valid.shape[1]
-    current = scenario.current_step
-    steps = np.arange(current - history_steps + 1, current + 1)
-    inside = (steps >= 0) & (steps < horizon)
-    hist = steps[inside]
-    all_valid = np.zeros((scenario.num_agents, history_steps), dtype=bool)
-    all_valid[:, inside] = scenario.valid[:, hist]
-    rows = np.flatnonzero(all_valid.any(axis=1))
-    n = rows.size
-    valid = all_valid[rows]
+    history = AgentHistory.of(scenario, history_steps)
+    valid, positions = history.valid, history.positions
+    headings = _fill_headings(history.headings, history.heading_valid & valid, positions, valid)
+    velocities = np.where((history.velocity_valid & valid)[..., None], history.velocities, 0.0)
+    origin = history.origin
+    heading = history.at_last(headings)
+    current_valid = history.current_valid
 
-    def history(array: np.ndarray, fill_shape: tuple[int, ...]) -> np.ndarray:
-        out = np.zeros((n, history_steps, *fill_shape), dtype=np.float64)
-        out[:, inside] = array[rows][:, hist]
-        return out
-
-    positions = history(scenario.position[..., :2], (2,))
-    positions[~valid] = 0.0
-    has_heading = np.zeros((n, history_steps), dtype=bool)
-    has_heading[:, inside] = scenario.heading_valid[rows][:, hist]
-    has_heading &= valid
-    headings = _fill_headings(history(scenario.heading, ()), has_heading, positions, valid)
-    has_velocity = np.zeros((n, history_steps), dtype=bool)
-    has_velocity[:, inside] = scenario.velocity_valid[rows][:, hist]
-    velocities = np.where((has_velocity & valid)[..., None], history(scenario.velocity, (2,)), 0.0)
-    step_valid = valid.copy()
-    step_valid[:, 0] = False
-    step_valid[:, 1:] &= valid[:, :-1]
-
-    last = history_steps - 1 - np.argmax(valid[:, ::-1], axis=1) if n else np.zeros(0, dtype=np.int64)
-    origin = positions[np.arange(n), last]
-    heading = headings[np.arange(n), last]
-    current_valid = valid[:, -1]
-
-    fsteps = np.arange(current + 1, current + 1 + future_steps)
-    f_inside = fsteps < horizon
-    y_valid = np.zeros((n, future_steps), dtype=bool)
-    future_xy = np.zeros((n, future_steps, 2), dtype=np.float64)
-    if f_inside.any():
-        y_valid[:, f_inside] = scenario.valid[rows][:, fsteps[f_inside]]
-        future_xy[:, f_inside] = scenario.position[rows][:, fsteps[f_inside], :2]
-    y_valid &= current_valid[:, None]
-    y = to_agent_frame(future_xy, origin, heading) if n else np.zeros((0, future_steps, 2), np.float32)
-    y[~y_valid] = 0.0
+    future = FutureTargets.of(scenario, history, future_steps)
+    y_valid = future.valid & current_valid[:, None]
+    y = future.in_agent_frames(origin, heading, y_valid)
 
     polygons = map_polygons(scenario, max_boundary_offset_m, parity)
-
     return QCNetSample(
         scenario_id=scenario.scenario_id,
-        track_id=[scenario.track_id[i] for i in rows],
+        track_id=history.track_id,
         positions=_tensor(positions, torch.float32),
         headings=_tensor(headings, torch.float32),
         velocities=_tensor(velocities, torch.float32),
         valid=_tensor(valid),
-        step_valid=_tensor(step_valid),
-        agent_type=_tensor(codes.agent_codes[scenario.agent_type[rows].astype(np.int64)]),
+        step_valid=_tensor(history.both_observed()),
+        agent_type=_tensor(codes.agent_codes[history.agent_type.astype(np.int64)]),
         origin=_tensor(origin, torch.float32),
         heading=_tensor(heading, torch.float32),
-        current_valid=_tensor(current_valid.copy()),
+        current_valid=_tensor(current_valid),
         y=_tensor(y, torch.float32),
         y_valid=_tensor(y_valid),
         pl_position=_tensor(polygons.position),
@@ -206,25 +166,4 @@ def featurize(scenario: Scenario, history_steps: int, future_steps: int,
 
 def collate(samples: Sequence[QCNetSample]) -> QCNetBatch:
     """Concatenate samples (same H and F) into one flat batch; polygon indices are offset per scene."""
-    if not samples:
-        raise ValueError("cannot collate an empty list of samples")
-    shapes = {tuple(s.positions.shape[1:2]) + tuple(s.y.shape[1:2]) for s in samples}
-    if len(shapes) > 1:
-        raise ValueError(f"samples of one batch need the same history/future lengths, got {sorted(shapes)}")
-    agents = torch.tensor([s.num_agents for s in samples], dtype=torch.long)
-    polygons = torch.tensor([s.pl_position.shape[0] for s in samples], dtype=torch.long)
-    pl_start = torch.cat([torch.zeros(1, dtype=torch.long), polygons.cumsum(0)[:-1]])
-    scenes = torch.arange(len(samples))
-    cat = {name: torch.cat([getattr(s, name) for s in samples]) for name in AGENT_FIELDS + POLYGON_FIELDS
-           + POINT_FIELDS}
-    return QCNetBatch(
-        track_id=[tid for s in samples for tid in s.track_id],
-        scenario_ids=[s.scenario_id for s in samples],
-        agent_batch=scenes.repeat_interleave(agents),
-        agent_ptr=torch.cat([torch.zeros(1, dtype=torch.long), agents.cumsum(0)]),
-        pl_batch=scenes.repeat_interleave(polygons),
-        pt_polygon=torch.cat([s.pt_polygon + pl_start[b] for b, s in enumerate(samples)]),
-        pl_edge_index=torch.cat([s.pl_edge_index + pl_start[b] for b, s in enumerate(samples)], dim=1),
-        pl_edge_type=torch.cat([s.pl_edge_type for s in samples]),
-        **cat,
-    )
+    return QCNetBatch.collate(samples)
