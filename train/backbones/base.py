@@ -6,41 +6,37 @@ window. Everything else a backbone does (its features, its graph, its decoder an
 trainer can move and checkpoint it, and a missing method is an error when the class is instantiated, not deep
 inside a run. Registered families (registry.py) bring their presets and their training recipes (recipe.py).
 
-Conventions every implementation keeps:
-- `featurize(scenario)` reads steps `current_step - history_steps + 1 .. current_step` as history. A pre-training
-  window (train/data/views.py) has `current_step = H - 1` and no future; a downstream sample is a whole converted
-  scenario, whose steps after `current_step` up to `future_steps` become the supervised label when present.
-  Only agents observed at least once in the history are kept (the window's leak rule), in source row order, so a
-  featurized window and a featurized downstream sample have the same layout. A backbone may normalise the whole
-  scene to one agent's frame (Forecast-MAE: the focal agent), so two windows may hold different agent sets and
-  frames: nothing generic pairs agents by row, only by (scene, track id) through `agent_index`.
+Conventions every implementation keeps (tests/train/backbones/test_backbone_contract.py checks each on every
+registered family's smallest preset, which is therefore its CPU preset):
+- `featurize(scenario)` reads steps `current_step - history_steps + 1 .. current_step` as history
+  (agent_history.py cuts them, and keeps the agents observed at least once in them, in source row order: the
+  window's leak rule) and the steps after it up to `future_steps` as the label (future_targets.py). A
+  pre-training window (train/data/views.py) has `current_step = H - 1` and no future; a downstream sample is a
+  whole converted scenario. So a featurized window and a featurized downstream sample have the same layout. A
+  backbone may normalise the whole scene to one agent's frame (Forecast-MAE: the focal agent), so two windows may
+  hold different agent sets and frames: nothing generic pairs agents by row, only by (scene, track id) through
+  `agent_index`. Samples and batches derive from scene_batch.py's `SceneSample` / `SceneBatch`.
+- The past never sees the future: every field of a featurized sample except `label_fields` is computed from
+  steps <= current_step only (agent set, frames, features), so deleting the steps after it changes nothing but
+  the labels.
 - `encode(batch)` and `ssl_embedding(batch)` are pure: they never mutate `batch` (HiVT's official forward rotates
   its targets in place, which breaks any second call on the same batch — e.g. the two views of SSL).
 - Agents of a batch are flat: `agent_index(batch)` names each embedding row by (scene in batch, track id) and
   gives its pose (origin, heading): the frame the backbone's `Prediction` is in, and so the frame of the
   reconstruction target (train/data/pair_batch.py). Which rows a benchmark scores follows from the names
-  (train/tasks/scoring.py), not from the backbone.
-- The past never sees the future: every field of a featurized sample except `label_fields` is computed from
-  steps <= current_step only (agent set, frames, features), so deleting the steps after it changes nothing but
-  the labels (tests/train/backbones/test_no_future_leak.py checks every registered backbone).
-
-What the next backbones need, and where it goes:
-- QCNet (qcnet/: scene-centric; map polygons with typed edges; a DETR-style decoder that reads map tokens and
-  per-step agent states): `forward(batch)` is the whole supervised path, so nothing generic decodes from
-  embeddings alone (there is no `decode(batch, embeddings)` here; HiVT keeps one of its own). Its SSL embedding
-  is the SSL decoder's per-recurrent-step query embeddings or the agent encoder's last step: `ssl_embedding`
-  returns either as one row per agent ([N, steps·D] or [N, D], `ssl_embed_dim` says which), and
-  `ssl_state_dict` names the weights behind it (what SSL trains and the momentum branch averages; the SSL
-  wrapper sets exactly those trainable, so a model may create SSL-only weights frozen for fine-tuning) while
-  `encoder_state_dict` stays what fine-tuning receives.
-- Forecast-MAE (forecast_mae/; agent-centric; a second pre-training objective, `--objective mae`, train/mae/): the
-  objective is a plug-in of the loop (train/runtime/objective.py) that needs the model's tokens before its
-  transformer blocks; a backbone offers them by also deriving from `MaskedTokenBackbone` below, and the objective
-  refuses any other with a message naming the backbone.
-- HPNet (hpnet/; pre-trained with K = 1 mode token, tiled to 6 for fine-tuning): its family registers the
-  pre-training option `num_modes=1` (registry.py `pretrain_options`: applied by pre-training unless the run gives
-  its own, not written to the encoder file), so fine-tuning builds the preset's K = 6, and its
-  `load_encoder_state_dict` tiles the pre-trained token to the six modes.
+  (train/tasks/scoring.py), not from the backbone. Rotating and shifting a scene moves these frames with it and
+  changes neither the embeddings nor the agent-frame predictions (parity=project).
+- `forward(batch)` is the whole supervised path, so nothing generic decodes from embeddings alone. A model whose
+  SSL representation is not its encoder output returns it from `ssl_embedding` as one row per agent
+  (`ssl_embed_dim` wide; QCNet's SSL decoder queries), and `ssl_state_dict` names the weights behind it (what SSL
+  trains and the momentum branch averages; the SSL wrapper sets exactly those trainable, so a model may create
+  SSL-only weights frozen for fine-tuning) while `encoder_state_dict` stays what fine-tuning receives.
+- A masked-token objective (`--objective mae`, train/mae/) needs the model's tokens before its transformer blocks:
+  a backbone offers them by also deriving from `MaskedTokenBackbone` below (Forecast-MAE); the objective refuses
+  any other with a message naming the backbone.
+- A family may register pre-training options (registry.py `pretrain_options`: HPNet's `num_modes=1`), applied by
+  pre-training unless the run gives its own and not written to the encoder file, so fine-tuning builds the
+  preset's values; its `load_encoder_state_dict` then adapts the weights (HPNet tiles its mode token).
 """
 
 from __future__ import annotations
@@ -96,7 +92,7 @@ class AgentIndex:
 
 
 class Backbone(nn.Module, ABC):
-    """What every backbone implements (HiVT, Forecast-MAE; QCNet and HPNet follow the same contract)."""
+    """What every backbone implements (module doc for the conventions)."""
 
     label_fields: ClassVar[tuple[str, ...]]  # the sample fields that hold the future (all others must be causal)
 
