@@ -1,7 +1,7 @@
 """Forecast-MAE backbone: the official parameter count, neighbourhood attention against NATTEN's index formulas,
-lane pieces against a direct resampling, forward/backward on each dataset, pure encode, the focal frame (choice,
-invariance to rotating and shifting the scene), the window/downstream layout, and the loss against a direct
-re-computation."""
+lane pieces against a direct resampling, forward/backward on each dataset, the focal frame (choice, features that
+stay when the scene rotates and shifts), and the loss against a direct re-computation (the contract every family
+keeps — no leak, SE(2) invariance, pure encode, learning, the CLI — is ../test_backbone_contract.py)."""
 
 from __future__ import annotations
 
@@ -142,7 +142,7 @@ def test_lane_pieces_resample_each_centreline_by_arc_length(av2: list[Scenario])
 # --- data and model on every dataset --------------------------------------------------------------------------
 
 @pytest.mark.parametrize("dataset", ["argoverse2", "argoverse1", "waymo"])
-def test_forward_backward_and_pure_encode_on_each_dataset(dataset: str, datasets: dict[str, list[Scenario]]) -> None:
+def test_forward_backward_on_each_dataset(dataset: str, datasets: dict[str, list[Scenario]]) -> None:
     torch.manual_seed(0)
     scenes = datasets[dataset]
     future = scenes[0].num_native_steps - scenes[0].current_step - 1
@@ -150,7 +150,6 @@ def test_forward_backward_and_pure_encode_on_each_dataset(dataset: str, datasets
     batch = net.collate([net.featurize(s) for s in scenes])
     assert int(batch.focal.sum()) == len(scenes)
     assert bool(net.has_labels(batch).any())
-    before = {k: v.clone() for k, v in batch.tensors().items()}
     prediction = net(batch)
     assert prediction.trajectories.shape == (batch.num_agents, 6, future, 2)
     loss = net.loss(batch, prediction)
@@ -159,31 +158,19 @@ def test_forward_backward_and_pure_encode_on_each_dataset(dataset: str, datasets
     grads = {n for n, p in net.named_parameters() if p.grad is not None and p.grad.abs().sum() > 0}
     assert any(n.startswith("hist_embed.") for n in grads) and any(n.startswith("lane_embed.") for n in grads)
     assert any(n.startswith("decoder.") for n in grads) and any(n.startswith("dense_predictor.") for n in grads)
-    net.eval()
-    with torch.no_grad():
-        first, second = net.encode(batch), net.encode(batch)
-    assert first.shape == (batch.num_agents, net.embed_dim) and torch.equal(first, second)
-    for name, value in batch.tensors().items():
-        assert torch.equal(value, before[name]), name
 
 
-@pytest.mark.parametrize("angle, shift", [(2.3, (37.0, -12.5)), (-0.9, (-5.0, 60.0))])
-def test_focal_frame_outputs_are_invariant_to_rotating_and_shifting(model: Backbone, av2: list[Scenario],
-                                                                    angle: float, shift: tuple[float, float]) -> None:
-    scene = av2[0]
-    base = model.collate([model.featurize(scene)])
-    moved = model.collate([model.featurize(transformed(scene, angle, shift))])
+def test_focal_frame_features_stay_when_the_scene_rotates_and_shifts(model: Backbone, av2: list[Scenario]) -> None:
+    """Every feature is in the focal frame, which turns with the scene (the contract checks the model's outputs)."""
+    angle = 2.3
+    base = model.collate([model.featurize(av2[0])])
+    moved = model.collate([model.featurize(transformed(av2[0], angle, (37.0, -12.5)))])
     assert base.track_id == moved.track_id and base.lane_points.shape == moved.lane_points.shape
     for name in ("x", "positions", "center", "angle", "y", "lane_points", "lane_center"):
         torch.testing.assert_close(getattr(base, name), getattr(moved, name), atol=2e-3, rtol=0)
     assert not torch.allclose(base.origin, moved.origin, atol=1.0)  # the scene did move
     heading_change = (moved.frame_heading - base.frame_heading - angle + math.pi) % (2 * math.pi) - math.pi
     assert heading_change.abs().max() < 1e-4
-    with torch.no_grad():
-        a, b = model(base), model(moved)
-        torch.testing.assert_close(model.encode(base), model.encode(moved), atol=2e-3, rtol=0)
-    torch.testing.assert_close(a.trajectories, b.trajectories, atol=2e-3, rtol=0)
-    torch.testing.assert_close(a.logits, b.logits, atol=2e-3, rtol=0)
 
 
 def test_features_in_the_focal_frame(model: Backbone, av2: list[Scenario]) -> None:
@@ -226,19 +213,6 @@ def test_focal_choice_falls_back_causally(av2: list[Scenario]) -> None:
     assert choose_focal(scene, rows, valid) == now[np.argmax(valid[now].sum(axis=1))]
     valid[:, -1] = False  # nobody observed now: the one observed latest
     assert valid[choose_focal(scene, rows, valid), -2]
-
-
-def test_window_and_downstream_share_layout(model: Backbone, av2: list[Scenario]) -> None:
-    scene = av2[0]
-    down = model.featurize(scene)
-    win = model.featurize(window(scene, 0, 50))  # the same 50 history steps, cut as a pre-training window
-    assert down.track_id == win.track_id
-    for name, value in down.tensors().items():
-        other = win.tensors()[name]
-        assert value.dtype == other.dtype and value.shape[1:] == other.shape[1:], name
-        if name not in model.label_fields:
-            assert torch.equal(value, other), name
-    assert not win.y_valid.any() and down.y_valid.any() and not win.future_ok.any()
 
 
 def test_loss_matches_a_direct_recomputation(model: Backbone, av2: list[Scenario]) -> None:

@@ -1,6 +1,7 @@
-"""`sp-train` end to end with Forecast-MAE (`forecast_mae32`) on tiny generated AV2 shards: pre-train with each
-objective → export the encoder → fine-tune from it → evaluate; an MAE run resumed mid-way gives the same losses and
-weights as an uninterrupted one; `--objective mae` with a backbone without tokens is refused before any run."""
+"""`sp-train` end to end with Forecast-MAE (`forecast_mae32`) on tiny generated AV2 shards: pre-train with the MAE
+objective → export the encoder → fine-tune from it → evaluate → predict (SmartPretrain's flow is the contract's,
+../test_backbone_contract.py); an MAE run resumed mid-way gives the same losses and weights as an uninterrupted
+one; `--objective mae` with a backbone without tokens is refused before any run."""
 
 from __future__ import annotations
 
@@ -48,32 +49,26 @@ def losses(run: Path, key: str) -> list[float]:
         return [float(r[key]) for r in csv.DictReader(f)]
 
 
-@pytest.mark.parametrize("objective", ["smartpretrain", "mae"])
-def test_pretrain_export_finetune_eval(objective: str, shards: dict[str, str], tmp_path: Path) -> None:
+def test_mae_pretrain_export_finetune_eval_predict(shards: dict[str, str], tmp_path: Path) -> None:
+    """The MAE objective's path through the command line (SmartPretrain's is the contract's, for every family)."""
     run, encoder, ft = tmp_path / "pt", tmp_path / "encoder.pt", tmp_path / "ft"
-    invoke("pretrain", "--shards", shards["train"], "--out", str(run), "--objective", objective, "--max-steps", "2",
+    invoke("pretrain", "--shards", shards["train"], "--out", str(run), "--objective", "mae", "--max-steps", "2",
            *COMMON)
     stored = json.loads((run / "config.json").read_text())
-    assert stored["objective"] == objective
-    key = "future_loss" if objective == "mae" else "tcl"
-    assert len(losses(run, key)) == 2
-    if objective == "mae":
-        assert stored["model_options"]["future_steps"] == 60  # from the data: the MAE reconstructs futures
-        assert all(v > 0 for k in ("history_loss", "lane_loss") for v in losses(run, k))
-        refused = RUNNER.invoke(app, ["export-encoder", str(run), "--out", str(encoder), "--branch", "momentum"])
-        assert refused.exit_code != 0 and "no momentum branch" in refused.output
+    assert stored["objective"] == "mae"
+    assert len(losses(run, "future_loss")) == 2
+    assert stored["model_options"]["future_steps"] == 60  # from the data: the MAE reconstructs futures
+    assert all(v > 0 for k in ("history_loss", "lane_loss") for v in losses(run, k))
+    refused = RUNNER.invoke(app, ["export-encoder", str(run), "--out", str(encoder), "--branch", "momentum"])
+    assert refused.exit_code != 0 and "no momentum branch" in refused.output
     drawn = RUNNER.invoke(app, ["show-reconstruction", str(run), "--out", str(tmp_path / "recon.png")])
-    if objective == "mae":
-        assert drawn.exit_code == 1 and "--objective mae" in drawn.output
-    else:
-        assert drawn.exit_code == 0 and (tmp_path / "recon.png").stat().st_size > 0, drawn.output
+    assert drawn.exit_code == 1 and "--objective mae" in drawn.output
     out = invoke("export-encoder", str(run), "--out", str(encoder))
     payload = read_encoder(encoder)
-    assert payload["objective"] == objective and payload["model"] == "forecast_mae32"
+    assert payload["objective"] == "mae" and payload["model"] == "forecast_mae32"
     checkpoint = load_checkpoint(run)["model"]
-    prefix = "backbone."
     for name, value in payload["state_dict"].items():
-        assert torch.equal(value, checkpoint[prefix + name]), name
+        assert torch.equal(value, checkpoint["backbone." + name]), name
     assert not any(k.startswith(("decoder.", "dense_predictor.", "future_embed.")) for k in payload["state_dict"])
     assert "encoder of step 2" in out
     invoke("finetune", "--init", str(encoder), "--shards", shards["train"], "--out", str(ft), "--max-steps", "2",

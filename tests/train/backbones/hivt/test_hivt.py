@@ -1,5 +1,6 @@
-"""HiVT backbone: official parameter counts, pure encode, SE(2) invariance, radius graphs against brute force,
-window/downstream layout parity, agent index, overfitting, and the history lengths of every dataset.
+"""HiVT backbone: official parameter counts, radius graphs against brute force, its label recipe, the agent index,
+the lane spacing, and the history lengths of every dataset (the contract every family keeps — no leak, SE(2)
+invariance, pure encode, learning, the CLI — is tests/train/backbones/test_backbone_contract.py).
 
 Scenarios come from the AV2 sample generator (110 steps, current step 49), converted by the project's reader."""
 
@@ -16,7 +17,6 @@ from smartpretrain.convert.config import ConvertConfig
 from smartpretrain.schema import Scenario
 from smartpretrain.train.backbones import Backbone, build
 from smartpretrain.train.backbones.hivt import HiVT
-from smartpretrain.train.backbones.hivt.features import HiVTBatch
 from smartpretrain.train.backbones.layers.graph import complete_graph, radius, radius_graph, segment_softmax
 from smartpretrain.train.data.views import window
 
@@ -36,41 +36,6 @@ def model() -> HiVT:
     return build("hivt64").eval()
 
 
-def tensors_of(batch: HiVTBatch) -> dict[str, torch.Tensor]:
-    return {name: value.clone() for name, value in batch.tensors().items()}
-
-
-def transformed(scenario: Scenario, angle: float, shift: tuple[float, float]) -> Scenario:
-    """The scene rotated by `angle` about the origin then shifted: positions, headings, velocities, map points.
-
-    Positions stay float64 (the original float32 values are exact in float64), so that the two scenes differ by
-    the transform only: re-rounding to float32 would perturb positions by ~1e-5 m, which for a near-stationary
-    agent is a large change of its displacement *direction* — noise in the data, not a frame bug of the model.
-    Unobserved steps stay zero, as the schema demands."""
-    c, s = math.cos(angle), math.sin(angle)
-    rot = np.array([[c, -s], [s, c]])
-    position = scenario.position.astype(np.float64)
-    position[..., :2] = position[..., :2] @ rot.T + np.asarray(shift)
-    position[~scenario.valid] = 0.0
-    heading = np.where(scenario.valid, (scenario.heading + angle + np.pi) % (2 * np.pi) - np.pi, 0.0)
-    velocity = np.where(scenario.valid[..., None], scenario.velocity @ rot.T, 0.0)
-    points = scenario.map_points.astype(np.float64)
-    points[:, :2] = points[:, :2] @ rot.T + np.asarray(shift)
-    return scenario.replace(position=position, heading=heading, velocity=velocity, map_points=points)
-
-
-def near_focal(scenario: Scenario, keep_m: float) -> Scenario:
-    """Only the agents within `keep_m` of the focal agent at the current step (a small, fast scene)."""
-    now = scenario.position[:, scenario.current_step, :2]
-    focal = int(np.flatnonzero(scenario.is_focal)[0])
-    rows = np.flatnonzero(scenario.valid[:, scenario.current_step]
-                          & (np.linalg.norm(now - now[focal], axis=1) < keep_m))
-    fields = ("agent_type", "category", "is_ego", "is_focal", "is_interest", "difficulty",
-              "position", "heading", "velocity", "size", "valid", "heading_valid", "velocity_valid")
-    return scenario.replace(track_id=[scenario.track_id[i] for i in rows],
-                            **{name: getattr(scenario, name)[rows] for name in fields})
-
-
 # --- model size ------------------------------------------------------------------------------------------------
 
 @pytest.mark.parametrize("name", sorted(OFFICIAL))
@@ -84,47 +49,6 @@ def test_parameter_counts_match_official(name: str) -> None:
     keys = set(net.encoder_state_dict())
     assert keys and all(k.startswith(("local_encoder.", "global_interactor.")) for k in keys)
     assert not any(k.startswith("decoder.") for k in keys)
-
-
-# --- purity ----------------------------------------------------------------------------------------------------
-
-def test_encode_is_pure_and_deterministic(model: HiVT, scenarios: list[Scenario]) -> None:
-    batch = model.collate([model.featurize(s) for s in scenarios])
-    before = tensors_of(batch)
-    with torch.no_grad():
-        first = model.encode(batch)
-        prediction = model.decode(batch, first)
-        loss = model.loss(batch, prediction)
-        second = model.encode(batch)
-    assert torch.isfinite(loss) and loss.item() != 0.0
-    assert torch.equal(first, second)
-    assert first.shape == (batch.num_agents, model.embed_dim)
-    assert torch.equal(model.decode(batch, second).trajectories, prediction.trajectories)
-    after = batch.tensors()
-    assert after.keys() == before.keys()
-    for name, value in before.items():
-        assert torch.equal(after[name], value), name
-
-
-# --- SE(2) invariance ------------------------------------------------------------------------------------------
-
-@pytest.mark.parametrize("angle, shift", [(2.3, (37.0, -12.5)), (-0.9, (-5.0, 60.0))])
-def test_embeddings_and_predictions_are_se2_invariant(model: HiVT, scenarios: list[Scenario], angle: float,
-                                                      shift: tuple[float, float]) -> None:
-    scene = scenarios[0]
-    base = model.collate([model.featurize(scene)])
-    moved = model.collate([model.featurize(transformed(scene, angle, shift))])
-    assert base.track_id == moved.track_id
-    assert base.lane_positions.shape == moved.lane_positions.shape
-    # The agent-frame labels do not move either (frames are built from the scene's own headings).
-    assert torch.allclose(base.y, moved.y, atol=1e-3)
-    assert not torch.allclose(base.positions, moved.positions, atol=1.0)
-    with torch.no_grad():
-        emb_a, emb_b = model.encode(base), model.encode(moved)
-        pred_a, pred_b = model.decode(base, emb_a), model.decode(moved, emb_b)
-    assert torch.allclose(emb_a, emb_b, atol=1e-4), (emb_a - emb_b).abs().max()
-    assert torch.allclose(pred_a.trajectories, pred_b.trajectories, atol=1e-4)
-    assert torch.allclose(pred_a.logits, pred_b.logits, atol=1e-4)
 
 
 # --- graphs ----------------------------------------------------------------------------------------------------
@@ -172,28 +96,15 @@ def test_segment_softmax_matches_dense() -> None:
 
 # --- features --------------------------------------------------------------------------------------------------
 
-def test_window_and_downstream_share_layout(model: HiVT, scenarios: list[Scenario]) -> None:
-    scene = scenarios[0]
-    assert scene.current_step == 49
-    down = model.featurize(scene)
-    win = model.featurize(window(scene, 30, 20))  # the same 20 history steps, cut as a pre-training window
-    a, b = down.tensors(), win.tensors()
-    assert a.keys() == b.keys()
-    for name in a:
-        assert a[name].dtype == b[name].dtype, name
-        assert a[name].shape[1:] == b[name].shape[1:], name
-    # Same history → identical inputs; only the labels differ.
-    assert down.track_id == win.track_id
-    for name in a:
-        if name not in ("y", "y_valid"):
-            assert torch.equal(a[name], b[name]), name
-    assert not win.y_valid.any() and down.y_valid.any()
+def test_labels_follow_hivts_recipe(model: HiVT, scenarios: list[Scenario]) -> None:
+    """Agents with a valid future step and at least two observed history steps; a window has none."""
+    down = model.featurize(scenarios[0])
     assert not down.y_valid[~down.current_valid].any()
-    down_batch, win_batch = model.collate([down]), model.collate([win])
-    labelled = down.y_valid.any(dim=1) & (down.valid.sum(dim=1) >= 2)  # HiVT's recipe: two history steps
-    assert torch.equal(model.has_labels(down_batch), labelled) and labelled.any()
-    assert not model.has_labels(win_batch).any()
-    target, valid = model.targets(down_batch)
+    labelled = down.y_valid.any(dim=1) & (down.valid.sum(dim=1) >= 2)
+    batch = model.collate([down])
+    assert torch.equal(model.has_labels(batch), labelled) and labelled.any()
+    assert not model.has_labels(model.collate([model.featurize(window(scenarios[0], 30, 20))])).any()
+    target, valid = model.targets(batch)
     assert target.shape == (down.num_agents, model.future_steps, 2) and torch.equal(valid, down.y_valid)
 
 
@@ -219,34 +130,7 @@ def test_agent_index_names_rows(model: HiVT, scenarios: list[Scenario]) -> None:
         assert model.encode(batch).shape[0] == len(index.track_id)
 
 
-# --- training --------------------------------------------------------------------------------------------------
-
-def test_loss_decreases_when_overfitting(scenarios: list[Scenario]) -> None:
-    torch.manual_seed(0)
-    # Small scenes and a 20 m radius keep this fast; the model is the full hivt64.
-    net = build("hivt64", local_radius=20.0).train()
-    batches = [net.collate([net.featurize(near_focal(s, 20.0))]) for s in scenarios]
-    assert all(bool(net.has_labels(b).any()) for b in batches)
-    optimizer = torch.optim.AdamW(net.parameters(), lr=1e-3)
-
-    def total() -> float:
-        with torch.no_grad():
-            net.eval()
-            value = sum(net.loss(b, net.decode(b, net.encode(b))).item() for b in batches)
-            net.train()
-        return value
-
-    start = total()
-    for step in range(30):
-        batch = batches[step % len(batches)]
-        loss = net.loss(batch, net.decode(batch, net.encode(batch)))
-        optimizer.zero_grad()
-        loss.backward()
-        optimizer.step()
-    end = total()
-    print(f"loss {start:.3f} -> {end:.3f}")
-    assert end < 0.8 * start
-
+# --- loss ------------------------------------------------------------------------------------------------------
 
 def test_loss_is_zero_without_labels(model: HiVT, scenarios: list[Scenario]) -> None:
     batch = model.collate([model.featurize(window(scenarios[0], 0, 20))])

@@ -1,13 +1,13 @@
-"""HPNet backbone: the official parameter count, a forward/backward on every dataset's samples and windows, pure
-encode, SE(2) invariance, predictions at each history step that read nothing after it, the loss against a loop
-written from the official training step, the lane graph against path enumeration, and K = 1 mode tokens tiled to 6.
+"""HPNet backbone: the official parameter count, a forward/backward on every dataset's samples and windows,
+predictions at each history step that read nothing after it, the loss against a loop written from the official
+training step, the lane graph against path enumeration, and K = 1 mode tokens tiled to 6 (the contract every
+family keeps — no leak, SE(2) invariance, pure encode, learning, the CLI — is ../test_backbone_contract.py).
 
 Scenarios come from the sample generators of all three datasets, converted by the project's readers."""
 
 from __future__ import annotations
 
 import dataclasses
-import math
 
 import numpy as np
 import pytest
@@ -24,7 +24,6 @@ from smartpretrain.convert.waymo.write import write_sample as write_womd
 from smartpretrain.schema import EdgeType, PolylineType, Scenario
 from smartpretrain.train.backbones import Backbone, build
 from smartpretrain.train.backbones.hpnet import HPNet
-from smartpretrain.train.backbones.hpnet.features import HPNetBatch
 from smartpretrain.train.backbones.hpnet.lanes import lane_graph
 from smartpretrain.train.backbones.registry import pretrain_options
 from smartpretrain.train.data.views import window
@@ -65,20 +64,6 @@ def near(scenario: Scenario, keep_m: float, max_agents: int = 12) -> Scenario:
               "position", "heading", "velocity", "size", "valid", "heading_valid", "velocity_valid")
     return scenario.replace(track_id=[scenario.track_id[i] for i in rows],
                             **{name: getattr(scenario, name)[rows] for name in fields})
-
-
-def transformed(scenario: Scenario, angle: float, shift: tuple[float, float]) -> Scenario:
-    """The scene rotated by `angle` about the origin then shifted (float64, so that only the transform differs)."""
-    c, s = math.cos(angle), math.sin(angle)
-    rot = np.array([[c, -s], [s, c]])
-    position = scenario.position.astype(np.float64)
-    position[..., :2] = position[..., :2] @ rot.T + np.asarray(shift)
-    position[~scenario.valid] = 0.0
-    heading = np.where(scenario.valid, (scenario.heading + angle + np.pi) % (2 * np.pi) - np.pi, 0.0)
-    velocity = np.where(scenario.valid[..., None], scenario.velocity @ rot.T, 0.0)
-    points = scenario.map_points.astype(np.float64)
-    points[:, :2] = points[:, :2] @ rot.T + np.asarray(shift)
-    return scenario.replace(position=position, heading=heading, velocity=velocity, map_points=points)
 
 
 def small(history: int = 20, future: int = 30, **options: object) -> HPNet:
@@ -131,73 +116,7 @@ def test_forward_backward_on_downstream_samples_and_windows(datasets: dict[str, 
         assert grad is not None and grad.abs().sum() > 0, name
 
 
-def test_loss_decreases_when_overfitting(datasets: dict[str, Scenario]) -> None:
-    net = small(20, 30, dropout=0.0).train()
-    batch = net.collate([net.featurize(near(datasets["argoverse1"], 20.0, 6))])
-    optimizer = torch.optim.AdamW(net.parameters(), lr=5e-3)
-    losses = []
-    for _ in range(40):
-        loss = net.loss(batch, net(batch))
-        optimizer.zero_grad()
-        loss.backward()
-        optimizer.step()
-        losses.append(loss.item())
-    print(f"loss {losses[0]:.3f} -> {losses[-1]:.3f}")
-    assert losses[-1] < 0.7 * losses[0]
-
-
-# --- purity, invariance, causality -----------------------------------------------------------------------------
-
-def tensors_of(batch: HPNetBatch) -> dict[str, torch.Tensor]:
-    return {name: value.clone() for name, value in batch.tensors().items()}
-
-
-def test_encode_is_pure_and_deterministic(datasets: dict[str, Scenario]) -> None:
-    net = small(50, 60).eval()
-    batch = net.collate([net.featurize(near(datasets["argoverse2"], 30.0))])
-    before = tensors_of(batch)
-    with torch.no_grad():
-        first = net.encode(batch)
-        prediction = net(batch)
-        loss = net.loss(batch, prediction)
-        second = net.encode(batch)
-        again = net(batch)
-    assert torch.isfinite(loss) and first.shape == (batch.num_agents, 32)
-    assert torch.equal(first, second) and torch.equal(prediction.trajectories, again.trajectories)
-    assert torch.equal(net.ssl_embedding(batch), first)
-    after = batch.tensors()
-    assert after.keys() == before.keys()
-    for name, value in before.items():
-        assert torch.equal(after[name], value), name
-
-
-def double(batch: HPNetBatch) -> HPNetBatch:
-    return dataclasses.replace(batch, **{name: value.double() for name, value in batch.tensors().items()
-                                         if value.dtype == torch.float32})
-
-
-@pytest.mark.parametrize("angle, shift", [(2.3, (37.0, -12.5)), (-0.9, (-5.0, 60.0))])
-def test_embeddings_and_agent_frame_predictions_are_se2_invariant(datasets: dict[str, Scenario], angle: float,
-                                                                  shift: tuple[float, float]) -> None:
-    # float64 inside the model: what remains is the features' rounding to float32 (~1e-5 m), not the model's own
-    net = small(50, 60).eval().double()
-    scene = near(datasets["argoverse2"], 30.0)
-    base = double(net.collate([net.featurize(scene)]))
-    moved = double(net.collate([net.featurize(transformed(scene, angle, shift))]))
-    assert base.track_id == moved.track_id and base.lane_position.shape == moved.lane_position.shape
-    assert torch.equal(base.lane_edge_index, moved.lane_edge_index)
-    assert torch.allclose(base.y, moved.y, atol=1e-3)
-    assert not torch.allclose(base.positions, moved.positions, atol=1.0)
-    with torch.no_grad():
-        emb_a, emb_b = net.encode(base), net.encode(moved)
-        pred_a, pred_b = net(base), net(moved)
-    assert torch.allclose(emb_a, emb_b, atol=1e-4), (emb_a - emb_b).abs().max()
-    current = base.current_valid
-    assert torch.allclose(pred_a.trajectories[current], pred_b.trajectories[current], atol=1e-3), \
-        (pred_a.trajectories - pred_b.trajectories)[current].abs().max()
-    assert torch.allclose(pred_a.logits[current], pred_b.logits[current], atol=1e-3), \
-        (pred_a.logits - pred_b.logits)[current].abs().max()
-
+# --- causality -------------------------------------------------------------------------------------------------
 
 def test_the_prediction_made_at_a_step_reads_no_later_step(datasets: dict[str, Scenario]) -> None:
     """Moving every agent at the steps after s changes nothing predicted at steps <= s (historical prediction
@@ -351,20 +270,6 @@ def test_one_pretrained_mode_token_is_tiled_to_six(datasets: dict[str, Scenario]
     assert all(not torch.allclose(tokens[a], tokens[b]) for a in range(6) for b in range(a))
     with pytest.raises(ValueError, match=r"mode_tokens\.weight: file \(6, 32\) vs model \(1, 32\)"):
         small(50, 60, num_modes=1).load_encoder_state_dict(six.encoder_state_dict())
-
-
-def test_window_and_downstream_sample_share_layout(datasets: dict[str, Scenario]) -> None:
-    net = small(20, 60)
-    scene = datasets["argoverse2"]
-    down = net.featurize(scene)
-    win = net.featurize(window(scene, 30, 20))  # the same 20 history steps, cut as a pre-training window
-    assert down.track_id == win.track_id
-    a, b = down.tensors(), win.tensors()
-    for name in a:
-        if name not in net.label_fields:
-            assert torch.equal(a[name], b[name]), name
-    assert not win.y_valid.any() and not win.future_valid.any() and down.y_valid.any()
-    assert not bool(net.has_labels(net.collate([win])).any())
 
 
 def test_an_empty_map_and_a_lone_agent_still_run(datasets: dict[str, Scenario]) -> None:

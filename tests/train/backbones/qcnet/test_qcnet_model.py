@@ -1,6 +1,7 @@
-"""QCNet backbone: the official parameter count, forward + backward on every dataset, pure encode, SE(2) invariance
-of embeddings (both SSL embeddings) and agent-frame predictions, the SSL weights, and the loss against the official
-formula written out per agent and step.
+"""QCNet backbone: the official parameter count, forward + backward on every dataset, the SSL decoder's embedding
+(pure, SE(2)-invariant) and the SSL weights, and the loss against the official formula written out per agent and
+step (the contract every family keeps — no leak, SE(2) invariance, pure encode, learning, the CLI — is
+../test_backbone_contract.py).
 
 Scenes come from the generators of all three native formats, converted by the project's readers; the model is the
 CPU preset `qcnet32` unless a test says otherwise."""
@@ -163,52 +164,23 @@ def test_loss_is_zero_without_labels(scenes: dict[str, Scenario]) -> None:
         net.loss(batch, QCNetPrediction(trajectories=torch.zeros(1), logits=torch.zeros(1)))
 
 
-# --- purity ----------------------------------------------------------------------------------------------------
+# --- the SSL decoder's embedding (the contract checks encode, forward and the default SSL embedding) ----------
 
-def test_encode_and_ssl_embedding_are_pure(scenes: dict[str, Scenario]) -> None:
-    torch.manual_seed(0)
-    net = build("qcnet32", ssl_embedding="decoder").eval()
-    batch = net.collate([net.featurize(small(scenes["argoverse2"]))])
-    before = tensors_of(batch)
-    with torch.no_grad():
-        first, ssl_first = net.encode(batch), net.ssl_embedding(batch)
-        prediction = net(batch)
-        net.loss(batch, prediction)
-        second, ssl_second = net.encode(batch), net.ssl_embedding(batch)
-    assert torch.equal(first, second) and torch.equal(ssl_first, ssl_second)
-    assert first.shape == (batch.num_agents, net.embed_dim)
-    assert ssl_first.shape == (batch.num_agents, net.ssl_embed_dim) and net.ssl_embed_dim == 3 * net.embed_dim
-    with torch.no_grad():
-        assert torch.equal(net(batch).trajectories, prediction.trajectories)
-    after = batch.tensors()
-    for name, value in before.items():
-        assert torch.equal(after[name], value), name
-
-
-# --- SE(2) invariance ------------------------------------------------------------------------------------------
-
-@pytest.mark.parametrize("angle, shift", [(2.3, (37.0, -12.5)), (-0.9, (-5.0, 60.0))])
-def test_embeddings_and_predictions_are_se2_invariant(scenes: dict[str, Scenario], angle: float,
-                                                      shift: tuple[float, float]) -> None:
+def test_the_ssl_decoder_embedding_is_pure_and_se2_invariant(scenes: dict[str, Scenario]) -> None:
     torch.manual_seed(0)
     scene = small(scenes["argoverse2"])
     net = build("qcnet32", ssl_embedding="decoder").eval()
-    agent_ssl = build("qcnet32", ssl_embedding="agent").eval()
-    base = net.collate([net.featurize(scene)])
-    moved = net.collate([net.featurize(transformed(scene, angle, shift))])
-    assert base.track_id == moved.track_id and base.pl_position.shape == moved.pl_position.shape
-    assert not torch.allclose(base.positions, moved.positions, atol=1.0)
-    assert torch.allclose(base.y, moved.y, atol=1e-3)  # labels are in the agents' own frames
+    batch = net.collate([net.featurize(scene)])
+    moved = net.collate([net.featurize(transformed(scene, 2.3, (37.0, -12.5)))])
+    before = tensors_of(batch)
     with torch.no_grad():
-        pairs = {"encode": (net.encode(base), net.encode(moved)),
-                 "ssl decoder": (net.ssl_embedding(base), net.ssl_embedding(moved)),
-                 "ssl agent": (agent_ssl.ssl_embedding(base), agent_ssl.ssl_embedding(moved))}
-        pred_a, pred_b = net(base), net(moved)
-    for name, (a, b) in pairs.items():
-        assert torch.allclose(a, b, atol=1e-3), (name, (a - b).abs().max())
-    assert torch.allclose(pred_a.trajectories, pred_b.trajectories, atol=1e-3)
-    assert torch.allclose(pred_a.logits, pred_b.logits, atol=1e-3)
-    assert torch.allclose(pred_a.scale, pred_b.scale, atol=1e-3)
+        first, second, other = net.ssl_embedding(batch), net.ssl_embedding(batch), net.ssl_embedding(moved)
+    assert first.shape == (batch.num_agents, net.ssl_embed_dim) and net.ssl_embed_dim == 3 * net.embed_dim
+    assert torch.equal(first, second)
+    torch.testing.assert_close(first, other, atol=1e-3, rtol=0)
+    after = batch.tensors()
+    for name, value in before.items():
+        assert torch.equal(after[name], value), name
 
 
 # --- SSL embeddings --------------------------------------------------------------------------------------------
