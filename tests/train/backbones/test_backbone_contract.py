@@ -6,7 +6,8 @@ covered the day it registers:
   gives the same sample but for the family's `label_fields`, and so does the same history cut as a pre-training
   window; under both parity modes and the options that change what a model reads, on generated AV2/AV1/WOMD
   scenes and the real samples when present (comparing whole samples covers the agent set, its order, each
-  agent's frame and every input at once);
+  agent's frame and every input at once); and no family module reads a scenario's steps but through the cut
+  (agent_history.py, future_targets.py);
 - SE(2) invariance (parity=project; the official networks' raw angles are not invariant, which is what
   parity=official reproduces): rotating and shifting the whole scene moves every agent frame with it and leaves
   the embeddings, the SSL embeddings and the agent-frame predictions as they were;
@@ -21,6 +22,7 @@ a few agents and the map around them. Family-specific checks stay in each family
 
 from __future__ import annotations
 
+import ast
 import dataclasses
 import functools
 import json
@@ -43,6 +45,7 @@ from smartpretrain.convert.waymo.read import read_scenario as read_womd
 from smartpretrain.convert.waymo.write import write_sample as write_womd
 from smartpretrain.schema import SCHEMA_VERSION, Scenario, encode, validate
 from smartpretrain.schema.setio import SetWriter, sample_key
+from smartpretrain.train import backbones as backbones_package
 from smartpretrain.train.backbones import Backbone, build, registry
 from smartpretrain.train.backbones.parity import PARITY_MODES
 from smartpretrain.train.cli import app
@@ -239,6 +242,31 @@ def leak_cases() -> list[tuple[str, Any]]:
               for family, variants in READING_OPTIONS.items() if family in FAMILIES for options in variants]
     cases.append(("tiny", lambda: TinyBackbone(history_steps=20, future_steps=30)))
     return cases
+
+
+def per_step_reads(source: str) -> list[str]:
+    """`name.field` for every read of a per-step array (position, valid, ...) off a parameter typed `Scenario`."""
+    found = []
+    for node in ast.walk(ast.parse(source)):
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+            scenarios = {a.arg for a in node.args.args + node.args.kwonlyargs
+                         if isinstance(a.annotation, ast.Name) and a.annotation.id == "Scenario"}
+            found += [f"{n.value.id}.{n.attr} (line {n.lineno})" for n in ast.walk(node)
+                      if isinstance(n, ast.Attribute) and isinstance(n.value, ast.Name) and n.value.id in scenarios
+                      and n.attr in _STEP_ARRAYS]
+    return found
+
+
+def test_only_the_cut_reads_a_scenarios_steps() -> None:
+    """The families read a scenario's per-step arrays through agent_history.py (steps <= the current one) and
+    future_targets.py (the labels) only, so that a featurize cannot pick a later step by mistake."""
+    root = Path(backbones_package.__path__[0])
+    assert per_step_reads((root / "agent_history.py").read_text()) and per_step_reads(
+        (root / "future_targets.py").read_text())  # the check sees reads where they are
+    readers = {str(path.relative_to(root)): reads for path in sorted(root.rglob("*.py"))
+               if path.name not in ("agent_history.py", "future_targets.py")
+               and (reads := per_step_reads(path.read_text()))}
+    assert not readers, readers
 
 
 def test_without_future_is_a_valid_history_only_scenario(datasets: list[Scenario]) -> None:
