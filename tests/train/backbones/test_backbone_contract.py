@@ -465,4 +465,5 @@ def test_pretrain_export_finetune_eval(family: str, shard_sets: dict[str, str], 
                               "--no-progress", "--batch-size", "2")
     result = json.loads(metrics.read_text())[str(tmp_path / "ft")][shard_sets["val"]]
     assert result["agents"] == 2  # AV2's benchmark: the focal track of each scenario
-    assert all(math.isfinite(result[name]) for name in ("minADE@6", "minFDE@6", "MR@6", "minFDE@1"))
+    scores = {name: value for name, value in result.items() if name.startswith(("minADE@", "minFDE@", "MR@"))}
+    assert "minFDE@1" in scores and len(scores) >= 4 and all(math.isfinite(v) for v in scores.values()), result
