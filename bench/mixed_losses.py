@@ -10,8 +10,14 @@ sees them (qcnet32's window pairs, in the backbone's frame): gap t' - t, distanc
 agent's anchor pose, speed, and the L1 of two predictors without learning (zeros: where TRL starts; constant
 velocity). Writes bench/results/mixed_losses.{json,md,png}.
 
-Usage: nice -n 10 .venv/bin/python bench/mixed_losses.py [--seeds 0 1] [--steps 50] [--out DIR]
-Runs are cached under OUT/runs/<variant>-seed<k>/ (a finished one is not rerun).
+`--datasets five` runs the same on all five generated sets (AV2 + AV1 + WOMD + Lyft + INTERACTION, 400 scenarios
+each, as bench/pretrain_effect.py's "pt all five"): one pre-training that logs `tcl/`, `trl/`, `loss/`, `count/`
+for every source, beside the AV2-only run; bench/results/mixed_losses-five.{json,md,png}.
+
+Usage: nice -n 10 .venv/bin/python bench/mixed_losses.py [--datasets three|five] [--seeds 0 1] [--steps 50]
+       [--out DIR] [--data DIR]
+Runs are cached under OUT/runs/<variant>-seed<k>/ (a finished one is not rerun); the generated sets under --data
+(bench/_pretrain_sets.py's layout, so bench/pretrain_effect.py's data folder can be reused as it is).
 """
 
 from __future__ import annotations
@@ -21,7 +27,6 @@ import json
 import math
 import shutil
 import statistics
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -30,38 +35,20 @@ from typing import Any
 import numpy as np
 import torch
 from _common import bench_parser, loadavg
+from _pretrain_sets import ALL_FIVE, ALL_THREE, pretrain_shards
 
 REPO = Path(__file__).resolve().parent.parent
-SP_CONVERT = str(Path(sys.executable).parent / "sp-convert")
 MODEL = "qcnet32"
 PER_DATASET, SHARD_SIZE, DATA_SEED = 400, 64, 0  # as bench/pretrain_effect.py's FULL sizes
-NATIVE = {"argoverse2": ("argoverse2", "train"), "argoverse1": ("argoverse1", "train"), "waymo": ("waymo", "training")}
-VARIANTS = {"AV2 only": ("argoverse2",), "all three": ("argoverse2", "argoverse1", "waymo")}
-COLORS = {"argoverse2": "tab:blue", "argoverse1": "tab:orange", "waymo": "tab:green"}
+# --datasets: the mixed run's sources, its name, and the report's file stem
+MIXES = {"three": ("all three", ALL_THREE, "mixed_losses"), "five": ("all five", ALL_FIVE, "mixed_losses-five")}
+COLORS = {"argoverse2": "tab:blue", "argoverse1": "tab:orange", "waymo": "tab:green", "lyft": "tab:red",
+          "interaction": "tab:purple"}
 
 
-def sh(*args: str) -> None:
-    done = subprocess.run(list(args), capture_output=True, text=True)
-    if done.returncode != 0:
-        raise RuntimeError(f"{' '.join(args)} failed ({done.returncode}):\n{done.stderr[-2000:]}")
-
-
-def make_data(root: Path) -> dict[str, str]:
+def make_data(root: Path, datasets: tuple[str, ...]) -> dict[str, str]:
     """The pre-training sets of bench/pretrain_effect.py (same generator seed, sizes, shard size, track policy)."""
-    marker = root / "done.json"
-    if marker.is_file():
-        return json.loads(marker.read_text())
-    shutil.rmtree(root, ignore_errors=True)
-    shards = {}
-    for dataset, (kind, split) in NATIVE.items():
-        native = root / "native" / dataset
-        sh(SP_CONVERT, "sample", kind, "--out", str(native), "--scenarios", str(PER_DATASET), "--seed", str(DATA_SEED))
-        extra = ["--map-dir", str(native / "maps")] if kind == "argoverse1" else []
-        sh(SP_CONVERT, kind, str(native / split), *extra, "--out", str(root / "shards"), "--tracks", "complete",
-           "--shard-size", str(SHARD_SIZE), "-q")
-        shards[dataset] = str(root / "shards" / kind / split)
-    marker.write_text(json.dumps(shards, indent=2))
-    return shards
+    return pretrain_shards(root, datasets, ("complete",), PER_DATASET, DATA_SEED, SHARD_SIZE)["complete"]
 
 
 def target_stats(shard_set: str, seed: int) -> dict[str, float]:
@@ -122,7 +109,8 @@ def run(name: str, sources: tuple[str, ...], shards: dict[str, str], seed: int, 
         shutil.rmtree(folder, ignore_errors=True)
         t0, load = time.time(), loadavg()
         config = PretrainConfig(shards=[shards[s] for s in sources], out=str(folder), model=MODEL, max_steps=steps,
-                                batch_size=16, lr=1e-3, warmup_steps=max(1, steps // 20), ssl_variant="paper",
+                                batch_size=16, lr=1e-3, warmup_steps=max(1, steps // 20),
+                                objective_options={"ssl_variant": "paper"},
                                 seed=seed, workers=0, log_every=1, checkpoint_every=10**9)
         pretrain(config, progress=False, tensorboard=False)
         shutil.rmtree(folder / "checkpoints", ignore_errors=True)
@@ -190,9 +178,9 @@ def plot(curves: dict[str, list[dict[str, str]]], sources_of: dict[str, tuple[st
     for ax, term in zip(axes[:2], ("trl", "tcl")):
         for name, rows in curves.items():
             steps = [int(r["step"]) for r in rows]
-            style = "k-" if name.startswith("all three") else "k:"
+            style = "k-" if name.startswith("all ") else "k:"
             ax.plot(steps, column(rows, term), style, lw=2, label=f"{name}: {term.upper()} (total)")
-            if name.startswith("all three"):
+            if name.startswith("all "):
                 for s in sources_of[name]:
                     ax.plot(steps, column(rows, f"{term}/{s}"), ".-", color=COLORS[s], lw=0.8, ms=4,
                             label=f"{name}: {term}/{s}")
@@ -200,7 +188,7 @@ def plot(curves: dict[str, list[dict[str, str]]], sources_of: dict[str, tuple[st
         ax.legend(fontsize=7, ncol=2)
     for name, rows in curves.items():
         steps = [int(r["step"]) for r in rows]
-        mixed = name.startswith("all three")
+        mixed = name.startswith("all ")
         axes[2].plot(steps, normalised_trl(rows, sources_of[name], targets), "k-" if mixed else "k:", lw=2,
                      label=f"{name}: TRL / zero-prediction L1 of the step's mix")
         if mixed:
@@ -209,7 +197,7 @@ def plot(curves: dict[str, list[dict[str, str]]], sources_of: dict[str, tuple[st
                              ".-", color=COLORS[s], lw=0.8, ms=4, label=f"{name}: trl/{s} / its zero-prediction L1")
     axes[2].set_ylabel("TRL relative to\npredicting zeros")
     axes[2].legend(fontsize=7)
-    mix = next(name for name in curves if name.startswith("all three"))
+    mix = next(name for name in curves if name.startswith("all "))
     rows = curves[mix]
     steps = np.array([int(r["step"]) for r in rows])
     bottom = np.zeros(len(rows))
@@ -260,8 +248,8 @@ def markdown(result: dict[str, Any]) -> str:
                          f"{p['tcl']['first']:.2f} → {p['tcl']['last']:.2f} | "
                          f"{p['trl']['first']:.2f} → {p['trl']['last']:.2f} | "
                          f"{z['first']:.2f} → {z['last']:.2f} |")
-    lines += ["", "How mixed the three-dataset stream's batches of 16 are (epoch 0; the default --shuffle-buffer 64 "
-              "vs one window over the whole epoch):", "",
+    lines += ["", f"How mixed the {result['setting']['mix']} stream's batches of 16 are (epoch 0; the default "
+              "--shuffle-buffer 64 vs one window over the whole epoch):", "",
               "| seed | shuffle buffer | single-dataset batches | mean share of a batch's largest dataset |",
               "|---|---|---|---|"]
     for m in result["batch_mixing"]:
@@ -280,16 +268,23 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--steps", type=int, default=50, help="pre-training steps per run")
     parser.add_argument("--out", type=Path, default=REPO / "bench" / "out" / "mixed_losses", help="work folder")
     parser.add_argument("--results", type=Path, default=REPO / "bench" / "results", help="where the report goes")
+    parser.add_argument("--datasets", choices=tuple(MIXES), default="three",
+                        help="the mixed run's sources: AV2 + AV1 + WOMD, or those + Lyft + INTERACTION")
+    parser.add_argument("--data", type=Path, default=None,
+                        help="folder of the generated sets (default OUT/data; bench/pretrain_effect.py's work-*/data "
+                             "holds the same sets)")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)  # as pretrain_effect.py's runs
-    shards = make_data(args.out / "data")
+    mix_name, mix_sources, stem = MIXES[args.datasets]
+    variants = {"AV2 only": ("argoverse2",), mix_name: mix_sources}
+    shards = make_data(args.data or args.out / "data", mix_sources)
     targets = {s: target_stats(path, args.seeds[0]) for s, path in shards.items()}
     print(json.dumps(targets, indent=1), flush=True)
-    mix = [shards[s] for s in VARIANTS["all three"]]
-    mixing = [batch_mix(mix, seed, buffer) for seed in args.seeds for buffer in (64, 3 * PER_DATASET)]
+    mix = [shards[s] for s in mix_sources]
+    mixing = [batch_mix(mix, seed, buffer) for seed in args.seeds for buffer in (64, len(mix) * PER_DATASET)]
     runs, curves, sources_of = {}, {}, {}
     for seed in args.seeds:
-        for name, sources in VARIANTS.items():
+        for name, sources in variants.items():
             rows = run(name, sources, shards, seed, args.steps, args.out)
             folder = args.out / "runs" / f"{name.replace(' ', '-')}-seed{seed}"
             timing = json.loads((folder / "timing.json").read_text()) if (folder / "timing.json").is_file() else {}
@@ -300,17 +295,18 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{name} seed {seed}: {json.dumps(runs[f'{name} seed {seed}']['summary'])}", flush=True)
     first = args.seeds[0]
     plot({k: v for k, v in curves.items() if k.endswith(f"(seed {first})")}, sources_of, targets,
-         args.results / "mixed_losses.png")
-    setting = {"model": MODEL, "ssl_variant": "paper", "scenarios_per_dataset": PER_DATASET, "shard_size": SHARD_SIZE,
+         args.results / f"{stem}.png")
+    setting = {"model": MODEL, "ssl_variant": "paper", "mix": mix_name, "datasets": list(mix_sources),
+               "scenarios_per_dataset": PER_DATASET, "shard_size": SHARD_SIZE,
                "tracks": "complete", "steps": args.steps, "batch": 16, "lr": 1e-3,
                "warmup_steps": max(1, args.steps // 20), "seeds": args.seeds, "torch_threads": 1}
     result = {"setting": setting, "targets": targets, "batch_mixing": mixing, "runs": runs,
               "per_step": {k: [{c: r[c] for c in r if c == "step" or "/" in c or c in ("loss", "tcl", "trl", "lr")}
                                for r in v] for k, v in curves.items()}}
     args.results.mkdir(parents=True, exist_ok=True)
-    (args.results / "mixed_losses.json").write_text(json.dumps(result, indent=1))
+    (args.results / f"{stem}.json").write_text(json.dumps(result, indent=1))
     text = markdown(result)
-    (args.results / "mixed_losses.md").write_text(text)
+    (args.results / f"{stem}.md").write_text(text)
     print(text)
     return 0
 

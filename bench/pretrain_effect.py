@@ -1,7 +1,8 @@
 """Does SmartPretrain pre-training help? Scratch vs pre-trained HiVT-64, same fine-tune budget, several seeds.
 
-The paper's Table 3 (no pre-training / pre-training on the downstream dataset / on all three datasets) and Table 4
-(TCL only / TRL only / both), plus the effect of converting the pre-training shards with `--tracks complete` vs
+The paper's Table 3 (no pre-training / pre-training on the downstream dataset / on all three datasets), its
+data-scaling question one step further (`pt all five`: + Lyft Level 5 + INTERACTION), Table 4 (TCL only / TRL only /
+both), plus the effect of converting the pre-training shards with `--tracks complete` vs
 `--tracks all`, on generated data that runs on a 2-core laptop. Every pre-trained variant gets the same pre-training
 budget (steps, batch, lr); every variant, scratch included, gets the same fine-tune budget on the same labeled AV2
 set and is scored on the same AV2 validation set. A seed changes the pre-training seed (weights init, stream order,
@@ -10,8 +11,12 @@ spread over seeds is the training noise the differences have to beat.
 
 Data (fixed data seeds; the validation seed is far from the training ones and disjointness of scenario ids is
 checked, not assumed):
-- pre-training mix, unlabeled: AV2 train + AV1 train + WOMD training, `Sizes.pt_per_dataset` scenarios each, converted
-  twice (`--tracks complete`, the converter's pre-training default, and `--tracks all`);
+- pre-training mix, unlabeled: AV2 train + AV1 train + WOMD training (+ Lyft train, benchmark cut, `--horizon 150`,
+  + INTERACTION recordings cut into 40-step cases), `Sizes.pt_per_dataset` scenarios each, converted twice
+  (`--tracks complete`, the converter's pre-training default, and `--tracks all`; bench/_pretrain_sets.py). Every
+  generator draws scene i from the same (seed, i), so AV2, AV1, WOMD and Lyft scene i share one road network, its
+  traffic simulated anew for each length (INTERACTION's junctions are its own generator's). The report says how each
+  set fits the backbone's windows (an INTERACTION case of 40 steps holds exactly one pair at H = 20, none at H = 50);
 - fine-tuning: the first `Sizes.ft` scenarios of the same AV2 train sample (the paper fine-tunes on the split it
   pre-trained on; here with fewer labels), `--tracks all`;
 - validation: `Sizes.val` AV2 val scenarios, `--tracks all`.
@@ -29,7 +34,8 @@ fine-tuning step: P = 50 pre-training steps and F = 120 fine-tuning steps is ~45
   (400) twice: at this budget the data is not the limit, steps are; more scenarios would only cost generation.
 - 320 validation scenarios, scored as the AV2 benchmark scores them (the focal track: 320 agents), and on the
   multi-agent set (focal + scored tracks, ~1,100 agents) as a second, less noisy reading.
-Generation and conversion take ~2 min. `--quick` shrinks everything to a ~1-minute smoke run (numbers meaningless).
+Generation and conversion take ~2 min (more with Lyft and INTERACTION). `--quick` shrinks everything to a ~1-minute
+smoke run (numbers meaningless).
 
 A token backbone (`--model forecast_mae` / `forecast_mae32`) adds its own MAE pre-training as variants (`pt AV2 only,
 MAE`, `pt all three, MAE`: the same budget, on whole scenarios instead of window pairs; the MAE reads as many future
@@ -57,7 +63,6 @@ import json
 import math
 import shutil
 import statistics
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -65,10 +70,10 @@ from typing import Any
 
 import numpy as np
 import torch
-from _common import bench_parser
+from _common import bench_parser, loadavg
+from _pretrain_sets import ALL_FIVE, ALL_THREE, SP_CONVERT, native_sample, pretrain_shards, sh
 
 REPO = Path(__file__).resolve().parent.parent
-SP_CONVERT = str(Path(sys.executable).parent / "sp-convert")
 # The backbone under test (`--model`, `--model-option`): module-level, set once by main() before any run.
 DEFAULT_MODEL = "hivt64"
 DEFAULT_MODEL_OPTIONS: dict[str, Any] = {"lane_spacing_m": 5.0}  # HiVT on 1 m maps: joined 5 m lane vectors
@@ -125,7 +130,7 @@ class Variant:
                 "pair_sampling": self.pair_sampling}
 
 
-ALL3 = ("argoverse2", "argoverse1", "waymo")
+ALL3, ALL5 = ALL_THREE, ALL_FIVE
 
 
 def token_backbone() -> bool:
@@ -144,6 +149,7 @@ def variants(main_tracks: str) -> list[Variant]:
         Variant("scratch"),
         Variant("pt AV2 only", ("argoverse2",), main_tracks),
         Variant("pt all three", ALL3, main_tracks),
+        Variant("pt all five", ALL5, main_tracks),
         Variant("pt all three, TCL only", ALL3, main_tracks, trl=False),
         Variant("pt all three, TRL only", ALL3, main_tracks, tcl=False),
         Variant(f"pt all three, --tracks {other}", ALL3, other),
@@ -154,7 +160,7 @@ def variants(main_tracks: str) -> list[Variant]:
 
 
 # Run first on every seed (a run cut short still has these): scratch vs SmartPretrain, and the MAE beside them.
-HEADLINE = ("scratch", "pt all three", "pt AV2 only", "pt AV2 only, MAE")
+HEADLINE = ("scratch", "pt all three", "pt all five", "pt AV2 only", "pt AV2 only, MAE")
 
 
 def slug(name: str) -> str:
@@ -165,59 +171,68 @@ def slug(name: str) -> str:
 # --- data ------------------------------------------------------------------------------------------------------
 
 
-def sh(*args: str) -> None:
-    """Run a CLI step quietly; show its output only when it fails (why: the converter's bars flood the log)."""
-    done = subprocess.run(list(args), capture_output=True, text=True)
-    if done.returncode != 0:
-        raise RuntimeError(f"{' '.join(args)} failed ({done.returncode}):\n{done.stdout[-2000:]}{done.stderr[-2000:]}")
-
-
 def av2_ids(split_dir: Path) -> set[str]:
     return {p.name for p in split_dir.iterdir() if p.is_dir()}
 
 
-def make_data(root: Path, sizes: Sizes) -> dict[str, Any]:
-    """Generate and convert every set once (a `done.json` marks it finished); returns shard paths and id checks."""
+def make_labelled(root: Path, sizes: Sizes) -> dict[str, Any]:
+    """The fine-tuning and validation sets, once (`done.json` marks them finished), with the id checks."""
     marker = root / "done.json"
     if marker.is_file():
         return json.loads(marker.read_text())
-    if root.exists():
-        shutil.rmtree(root)
     t0 = time.time()
     native = root / "native"
-    n = str(sizes.pt_per_dataset)
-    sh(SP_CONVERT, "sample", "argoverse2", "--out", str(native / "pt-av2"), "--scenarios", n, "--seed", str(TRAIN_SEED))
-    sh(SP_CONVERT, "sample", "argoverse1", "--out", str(native / "pt-av1"), "--scenarios", n, "--seed", str(TRAIN_SEED))
-    sh(SP_CONVERT, "sample", "waymo", "--out", str(native / "pt-womd"), "--scenarios", n, "--seed", str(TRAIN_SEED))
+    labeled = root / "shards-labeled"
+    for stale in (native / "ft-av2", native / "val-av2", labeled):
+        shutil.rmtree(stale, ignore_errors=True)  # an unfinished earlier attempt (the pre-training sets are kept)
+    pt_native = native_sample(root, "argoverse2", sizes.pt_per_dataset, TRAIN_SEED)
     # the labeled set: the first FT scenarios of the same AV2 sample (scenario i depends only on (seed, i))
     sh(SP_CONVERT, "sample", "argoverse2", "--out", str(native / "ft-av2"), "--scenarios", str(sizes.ft),
-       "--seed", str(TRAIN_SEED))
+       "--seed", str(TRAIN_SEED), "-q")
     sh(SP_CONVERT, "sample", "argoverse2", "--out", str(native / "val-av2"), "--scenarios", str(sizes.val),
-       "--seed", str(VAL_SEED), "--split", "val")
-    pt_ids, ft_ids = av2_ids(native / "pt-av2" / "train"), av2_ids(native / "ft-av2" / "train")
+       "--seed", str(VAL_SEED), "--split", "val", "-q")
+    pt_ids, ft_ids = av2_ids(pt_native / "train"), av2_ids(native / "ft-av2" / "train")
     val_ids = av2_ids(native / "val-av2" / "val")
     checks = {"pt_av2": len(pt_ids), "ft": len(ft_ids), "val": len(val_ids),
               "ft_subset_of_pt": ft_ids <= pt_ids, "val_shared_with_train": len(val_ids & (pt_ids | ft_ids))}
     if checks["val_shared_with_train"] or not checks["ft_subset_of_pt"] or len(val_ids) != sizes.val:
         raise RuntimeError(f"data split check failed: {checks}")
-    shards: dict[str, Any] = {}
     common = ["--shard-size", "64", "-q"]
-    for tracks in ("complete", "all"):
-        out = root / f"shards-{tracks}"
-        sh(SP_CONVERT, "argoverse2", str(native / "pt-av2" / "train"), "--out", str(out), "--tracks", tracks,
-           "--workers", "2", *common)
-        sh(SP_CONVERT, "argoverse1", str(native / "pt-av1" / "train"), "--map-dir", str(native / "pt-av1" / "maps"),
-           "--out", str(out), "--tracks", tracks, *common)
-        sh(SP_CONVERT, "waymo", str(native / "pt-womd" / "training"), "--out", str(out), "--tracks", tracks, *common)
-        shards[tracks] = {"argoverse2": str(out / "argoverse2" / "train"),
-                          "argoverse1": str(out / "argoverse1" / "train"), "waymo": str(out / "waymo" / "training")}
-    labeled = root / "shards-labeled"
     sh(SP_CONVERT, "argoverse2", str(native / "ft-av2" / "train"), "--out", str(labeled), "--tracks", "all", *common)
     sh(SP_CONVERT, "argoverse2", str(native / "val-av2" / "val"), "--out", str(labeled), "--tracks", "all", *common)
-    info = {"pretrain": shards, "finetune": str(labeled / "argoverse2" / "train"),
-            "val": str(labeled / "argoverse2" / "val"), "checks": checks, "seconds": round(time.time() - t0, 1)}
+    info = {"finetune": str(labeled / "argoverse2" / "train"), "val": str(labeled / "argoverse2" / "val"),
+            "checks": checks, "seconds": round(time.time() - t0, 1)}
     marker.write_text(json.dumps(info, indent=2))
     return info
+
+
+def make_data(root: Path, sizes: Sizes) -> dict[str, Any]:
+    """Every set the variants read: the labelled AV2 sets and the five pre-training sets under both track
+    policies (bench/_pretrain_sets.py: made once each, so a folder made before Lyft and INTERACTION gains only
+    those). Returns shard paths and the id checks."""
+    info = make_labelled(root, sizes)
+    t0 = time.time()
+    info["pretrain"] = pretrain_shards(root, ALL5, ("complete", "all"), sizes.pt_per_dataset, TRAIN_SEED)
+    info["pretrain_sets_seconds_this_run"] = round(time.time() - t0, 1)
+    return info
+
+
+def window_fit(shards: dict[str, str], history: int) -> dict[str, Any]:
+    """Per pre-training set, how its scenarios fit the backbone's windows: native steps, the number of (t, t')
+    window pairs a scenario allows (K(K+1)/2 with K = N - 2H + 1), and the epoch-0 pairs drawn and skipped."""
+    from smartpretrain.train.data.pairs import WindowPairs
+    from smartpretrain.train.data.stream import ShardStream
+
+    out: dict[str, Any] = {}
+    for dataset, path in shards.items():
+        steps = [s.num_native_steps for s in ShardStream([path], shuffle_buffer=1)]
+        choices = [max(n - 2 * history + 1, 0) * (max(n - 2 * history + 1, 0) + 1) // 2 for n in steps]
+        pairs = WindowPairs(ShardStream([path], shuffle_buffer=1), history, seed=0)
+        drawn = sum(1 for _ in pairs)
+        out[dataset] = {"scenarios": len(steps), "native_steps": [min(steps), max(steps)],
+                        "window_pairs_per_scenario": [min(choices), max(choices)], "pairs_drawn_epoch0": drawn,
+                        "skipped": dict(pairs.skipped)}
+    return out
 
 
 # --- training ----------------------------------------------------------------------------------------------------
@@ -321,7 +336,8 @@ def run_variant(variant: Variant, seed: int, sizes: Sizes, data: dict[str, Any],
     if folder.exists():
         shutil.rmtree(folder)  # an unfinished earlier attempt: redo it whole
     folder.mkdir(parents=True)
-    result: dict[str, Any] = {"variant": variant.name, "seed": seed, "spec": dataclasses.asdict(variant)}
+    result: dict[str, Any] = {"variant": variant.name, "seed": seed, "spec": dataclasses.asdict(variant),
+                              "loadavg_before": loadavg()}
     encoder = None
     t0 = time.time()
     if variant.pretrained:
@@ -361,6 +377,7 @@ def run_variant(variant: Variant, seed: int, sizes: Sizes, data: dict[str, Any],
     result["val_multi_agent"] = evaluate(folder / "finetune", [data["val"]], progress=False,
                                          scored="multi-agent")[data["val"]]
     result["seconds"] = round(time.time() - t0, 1)
+    result["loadavg_after"] = loadavg()
     result_file.write_text(json.dumps(result, indent=2))
     return result
 
@@ -374,6 +391,23 @@ def mean_std(values: list[float]) -> tuple[float, float]:
     return statistics.fmean(values), (statistics.stdev(values) if len(values) > 1 else float("nan"))
 
 
+def run_costs(runs: list[dict[str, Any]]) -> dict[str, Any]:
+    """Mean wall seconds of the runs' pre-training and fine-tuning, per step, and the load range they ran at."""
+    pre = [r["pretrain"]["seconds"] for r in runs if r.get("pretrain")]
+    ft = [r["finetune"]["seconds"] for r in runs]
+    loads = [x for r in runs for x in (r.get("loadavg_before", [None])[0], r.get("loadavg_after", [None])[0])
+             if x is not None]
+    out: dict[str, Any] = {"finetune_s": statistics.fmean(ft),
+                           "finetune_s_per_step": statistics.fmean(r["finetune"]["seconds"] / r["finetune"]["steps"]
+                                                                   for r in runs),
+                           "load": f"{min(loads):.1f}-{max(loads):.1f}" if loads else "?"}
+    if pre:
+        out["pretrain_s"] = statistics.fmean(pre)
+        out["pretrain_s_per_step"] = statistics.fmean(r["pretrain"]["seconds"] / r["pretrain"]["steps"]
+                                                      for r in runs if r.get("pretrain"))
+    return out
+
+
 def summarise(results: list[dict[str, Any]], order: list[str], cv: dict[str, float],
               cv_multi: dict[str, float]) -> dict[str, Any]:
     """Per variant: mean/std of each metric over seeds, and minFDE's relative change vs scratch (of the means,
@@ -384,6 +418,7 @@ def summarise(results: list[dict[str, Any]], order: list[str], cv: dict[str, flo
     scratch = {r["seed"]: r["val"]["minFDE@6"] for r in by.get("scratch", [])}
     base = statistics.fmean(scratch.values()) if scratch else float("nan")
     rows: dict[str, Any] = {}
+    costs: dict[str, Any] = {}
     for name in order:
         runs = sorted(by.get(name, []), key=lambda r: r["seed"])
         if not runs:
@@ -404,7 +439,8 @@ def summarise(results: list[dict[str, Any]], order: list[str], cv: dict[str, flo
             row["embedding_spread_seed0"] = runs[0]["embedding_spread"]
         row["finetune_loss_last"] = mean_std([r["finetune"]["loss_last"] for r in runs])
         rows[name] = row
-    return {"variants": rows, "constant_velocity": {m: cv[m] for m in METRICS},
+        costs[name] = run_costs(runs)
+    return {"variants": rows, "costs": costs, "constant_velocity": {m: cv[m] for m in METRICS},
             "constant_velocity_multi_agent": {m: cv_multi[m] for m in METRICS}}
 
 
@@ -451,14 +487,32 @@ def markdown(summary: dict[str, Any], meta: dict[str, Any]) -> str:
         cells.append(" / ".join(mae) if mae else "off")
         lines.append(f"| {name} | {' | '.join(cells)} | {s['std_normalised_x_sqrtD']:.3f} | "
                      f"{s['mean_pairwise_cos']:.3f} |")
-    lines += ["", f"Wall time: {meta['wall_s']:.0f} s ({meta['machine']})."]
+    if "windows" in meta:
+        lines += ["", f"How each pre-training set fits the backbone's windows (history H = {meta['history_steps']}; "
+                  "window pairs a scenario allows: K(K+1)/2, K = N - 2H + 1; epoch 0's pairs drawn and skipped):", "",
+                  "| set | scenarios | native steps N | window pairs per scenario | pairs drawn | skipped |",
+                  "|---|---|---|---|---|---|"]
+        for name, w in meta["windows"].items():
+            steps, choices = w["native_steps"], w["window_pairs_per_scenario"]
+            lines.append(f"| {name} | {w['scenarios']} | {steps[0]}-{steps[1]} | {choices[0]}-{choices[1]} | "
+                         f"{w['pairs_drawn_epoch0']} | {json.dumps(w['skipped']) if w['skipped'] else 0} |")
+    lines += ["", "Cost per run (mean over seeds; s per step includes start-up; 1-min load average before / after):",
+              "", "| variant | pre-training s | s/step | fine-tune s | s/step | load before / after |",
+              "|---|---|---|---|---|---|"]
+    for name, cost in summary.get("costs", {}).items():
+        pre = (f"{cost['pretrain_s']:.0f} | {cost['pretrain_s_per_step']:.2f}" if cost.get("pretrain_s") is not None
+               else "- | -")
+        lines.append(f"| {name} | {pre} | {cost['finetune_s']:.0f} | {cost['finetune_s_per_step']:.2f} | "
+                     f"{cost['load']} |")
+    lines += ["", f"Wall time: {meta['wall_s']:.0f} s ({meta['machine']}); load average at start "
+              f"{meta.get('loadavg_start')}, at the report {meta.get('loadavg_report')}."]
     return "\n".join(lines) + "\n"
 
 
 def write_report(out: Path, results: list[dict[str, Any]], meta: dict[str, Any], cv: dict[str, float],
                  cv_multi: dict[str, float], sizes: Sizes, t0: float) -> str:
     """results.json + results.md from the runs so far; returns the Markdown."""
-    meta = {**meta, "wall_s": time.time() - t0, "runs_done": len(results)}
+    meta = {**meta, "wall_s": time.time() - t0, "runs_done": len(results), "loadavg_report": loadavg()}
     summary = summarise(results, [v.name for v in variants(sizes.main_tracks)], cv, cv_multi)
     out.mkdir(parents=True, exist_ok=True)
     # one report per backbone setting: runs of two models sharing OUT (and its data) do not overwrite each other
@@ -505,6 +559,9 @@ def main(argv: list[str] | None = None) -> int:
     data = make_data(out / (f"work-{sizes.key()}" + ("" if branch == "momentum" else f"-{branch}")) / "data", sizes)
     print(f"data ready ({data['seconds']} s when made): {json.dumps(data['checks'])}", flush=True)
     probe = val_scenarios(data["val"])
+    from smartpretrain.train.tasks.pretrain import PretrainConfig
+
+    history = PretrainConfig(shards=[], model=MODEL, model_options=dict(MODEL_OPTIONS)).backbone().history_steps
     todo = variants(sizes.main_tracks)
     if args.only:
         todo = [v for v in todo if slug(v.name) in args.only]
@@ -518,7 +575,9 @@ def main(argv: list[str] | None = None) -> int:
                             "model": [MODEL, MODEL_OPTIONS], "model_key": work.name.removeprefix("work-"),
                             "encoder_branch": branch,
                             "seeds": args.seeds, "machine": f"{torch.get_num_threads()} torch threads, CPU",
-                            "random_encoder_spread": embedding_spread(None, probe, 0), "data_checks": data["checks"]}
+                            "random_encoder_spread": embedding_spread(None, probe, 0), "data_checks": data["checks"],
+                            "loadavg_start": loadavg(), "history_steps": history,
+                            "windows": window_fit(data["pretrain"][sizes.main_tracks], history)}
     results: list[dict[str, Any]] = []
     text = ""
     for seed, variant in plan:
