@@ -63,7 +63,6 @@ import time
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 from _common import bench_parser
 
@@ -277,33 +276,11 @@ def embedding_spread(encoder: str | None, scenarios: list, seed: int) -> dict[st
 
 
 def constant_velocity(val: str, scored: str = "benchmark") -> dict[str, float]:
-    """minADE/minFDE/MR of a constant-velocity extrapolation (no learning, no backbone): each scored agent moves on
-    with the velocity between its last two observed history steps; compared in the scene frame (distances do not
-    depend on the frame)."""
-    from smartpretrain.train.data.stream import ShardStream
-    from smartpretrain.train.tasks.metrics import ForecastMetrics
-    from smartpretrain.train.tasks.scoring import scored_agents
+    """minADE/minFDE/MR of the constant-velocity baseline (no learning; train/tasks/constant_velocity.py) on the
+    agents and horizon a model is scored on."""
+    from smartpretrain.train.tasks.constant_velocity import evaluate_constant_velocity
 
-    metrics = ForecastMetrics(ks=(6,))
-    for scenario in ShardStream([val], shuffle_buffer=1):
-        c, future = scenario.current_step, scenario.num_native_steps - scenario.current_step - 1
-        rows = np.flatnonzero(scored_agents(scenario, scored) & scenario.valid[:, c])
-        if future < 1 or rows.size == 0:
-            continue
-        xy = scenario.position[rows, :, :2].astype(np.float64)
-        velocity = np.zeros((rows.size, 2))
-        for i, row in enumerate(rows):
-            seen = np.flatnonzero(scenario.valid[row, :c])
-            if seen.size:
-                velocity[i] = (xy[i, c] - xy[i, seen[-1]]) / (c - seen[-1])
-        steps = np.arange(1, future + 1)
-        pred = xy[:, c, None, :] + velocity[:, None, :] * steps[None, :, None]
-        truth = xy[:, c + 1:c + 1 + future]
-        valid = scenario.valid[rows, c + 1:c + 1 + future]
-        trajectories = torch.from_numpy(pred)[:, None].expand(-1, 6, -1, -1)
-        metrics.update(trajectories, torch.full((rows.size, 6), 1 / 6, dtype=torch.float64),
-                       torch.from_numpy(truth), torch.from_numpy(valid))
-    return metrics.compute()
+    return evaluate_constant_velocity([val], scored=scored)[val]
 
 
 def run_variant(variant: Variant, seed: int, sizes: Sizes, data: dict[str, Any], root: Path,

@@ -81,16 +81,35 @@ def format_table(results: dict[str, dict[str, dict[str, float]]]) -> str:
                 lines.append(f"| {run} | {source} | {scored} | {k} | {values[f'minADE@{k}']:.3f} | "
                              f"{values[f'minFDE@{k}']:.3f} | "
                              f"{values[f'MR@{k}']:.3f} | {values[f'brier-minFDE@{k}']:.3f} | {values['agents']} |")
-    return "\n".join(lines)
+    return "\n".join(lines + compare_with_constant_velocity(results))
+
+
+def compare_with_constant_velocity(results: dict[str, dict[str, dict[str, float]]]) -> list[str]:
+    """Lines saying how far each run's minFDE@6 is below (or above) the constant-velocity row on each shard set
+    (none without that row): learning shows against that floor, whatever the data's size."""
+    from smartpretrain.train.tasks.constant_velocity import CONSTANT_VELOCITY
+
+    baseline = results.get(CONSTANT_VELOCITY, {})
+    lines = []
+    for run, per_set in results.items():
+        for source, values in per_set.items():
+            if run == CONSTANT_VELOCITY or source not in baseline:
+                continue
+            floor = baseline[source]["minFDE@6"]
+            change = values["minFDE@6"] / floor - 1.0
+            lines.append(f"{run} on {source}: minFDE@6 {values['minFDE@6']:.3f} m, {abs(change) * 100:.0f}% "
+                         f"{'below' if change < 0 else 'above'} constant velocity ({floor:.3f} m)")
+    return [""] + lines if lines else []
 
 
 def predict(run: Path | str, shards: list[str], out: Path | str, *, batch_size: int = 32, device: str = "cpu",
             png_dir: Path | None = None, scenario_ids: Sequence[str] = (), png_limit: int = 0,
-            progress: bool = True, scored: str = DEFAULT_SCORED_SET) -> dict[str, int]:
+            progress: bool = True, scored: str = DEFAULT_SCORED_SET, png_min_speed: float = 0.0) -> dict[str, int]:
     """Predictions of every agent of the `scored` set to `out` (parquet: scenario_id, track_id, mode,
     probability, step, x, y in the dataset's map frame), and PNGs for `scenario_ids` (or the first `png_limit`
-    scenarios) to `png_dir`."""
+    scenarios with a scored agent at `png_min_speed` m/s or faster at the current step) to `png_dir`."""
     from smartpretrain.train.plots.predictions import draw_predictions
+    from smartpretrain.train.tasks.constant_velocity import current_speed
 
     chosen = torch.device(device)
     backbone = backbone_from_run(run)
@@ -123,8 +142,11 @@ def predict(run: Path | str, shards: list[str], out: Path | str, *, batch_size: 
                     columns["y"] += world[mode, :, 1].tolist()
             if png_dir is not None:
                 for b, scenario in enumerate(scenarios):
-                    if (scenario.scenario_id in wanted) or (not wanted and drawn < png_limit):
-                        rows = np.flatnonzero(in_set & (scenes == b))
+                    rows = np.flatnonzero(in_set & (scenes == b))
+                    fast = bool(rows.size) and current_speed(
+                        scenario, np.flatnonzero(np.isin(scenario.track_id, [index.track_id[r] for r in rows]))
+                    ).max() >= png_min_speed
+                    if (scenario.scenario_id in wanted) or (not wanted and drawn < png_limit and fast):
                         draw_predictions(scenario, [index.track_id[r] for r in rows], scene_xy[rows], prob[rows],
                                          Path(png_dir) / f"{scenario.scenario_id}.png")
                         drawn += 1
