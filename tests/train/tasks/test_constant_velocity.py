@@ -16,13 +16,14 @@ from smartpretrain.schema import SCHEMA_VERSION, TrackCategory, encode
 from smartpretrain.schema.setio import SetWriter, sample_key
 from smartpretrain.train.backbones import register
 from smartpretrain.train.cli import app
+from smartpretrain.train.data.stream import ShardStream
 from smartpretrain.train.tasks.constant_velocity import (
     CONSTANT_VELOCITY,
     current_speed,
     evaluate_constant_velocity,
     update_with_scenario,
 )
-from smartpretrain.train.tasks.evaluate import compare_with_constant_velocity
+from smartpretrain.train.tasks.evaluate import compare_with_constant_velocity, predict
 from smartpretrain.train.tasks.finetune import FinetuneConfig, finetune
 from smartpretrain.train.tasks.metrics import ForecastMetrics
 from synthetic_shards import synthetic_scenario
@@ -138,10 +139,31 @@ def av2_sets(tmp_path_factory: pytest.TempPathFactory) -> dict[str, str]:
     return out
 
 
-def test_row_next_to_a_run_scores_the_same_agents(av2_sets: dict[str, str], tmp_path: Path) -> None:
-    run = tmp_path / "run"
+@pytest.fixture(scope="module")
+def tiny_run(av2_sets: dict[str, str], tmp_path_factory: pytest.TempPathFactory) -> Path:
+    run = tmp_path_factory.mktemp("cv-run") / "run"
     finetune(FinetuneConfig(shards=[av2_sets["train"]], out=str(run), model="tiny10", max_steps=1, batch_size=4,
-                            workers=0, device="cpu"), progress=False)
+                            workers=0, device="cpu", future_steps=30), progress=False)
+    return run
+
+
+def test_predict_draws_only_scenes_with_a_fast_scored_agent(av2_sets: dict[str, str], tiny_run: Path,
+                                                            tmp_path: Path) -> None:
+    speeds = {}
+    for scenario in ShardStream([av2_sets["val"]], shuffle_buffer=1):  # the focal agent's speed, by hand
+        focal = int(np.flatnonzero(scenario.is_focal)[0])
+        c = scenario.current_step
+        step = scenario.position[focal, c, :2] - scenario.position[focal, c - 1, :2]
+        speeds[scenario.scenario_id] = float(np.hypot(*step)) / scenario.dt
+    threshold = sorted(speeds.values())[1] + 1e-6  # the two slowest scenes are left out
+    counts = predict(tiny_run, [av2_sets["val"]], tmp_path / "p.parquet", png_dir=tmp_path / "png", png_limit=10,
+                     png_min_speed=threshold, progress=False)
+    drawn = {p.stem for p in (tmp_path / "png").glob("*.png")}
+    assert counts["pngs"] == len(drawn) == 2 and drawn == {s for s, v in speeds.items() if v >= threshold}
+
+
+def test_row_next_to_a_run_scores_the_same_agents(av2_sets: dict[str, str], tiny_run: Path, tmp_path: Path) -> None:
+    run = tiny_run
     out = tmp_path / "eval.json"
     result = CliRunner().invoke(app, ["eval", str(run), "--constant-velocity", "--shards", av2_sets["val"],
                                       "--scored", "multi-agent", "--out", str(out), "--no-progress",
@@ -150,9 +172,11 @@ def test_row_next_to_a_run_scores_the_same_agents(av2_sets: dict[str, str], tmp_
     table = json.loads(out.read_text())
     model, cv = table[str(run)][av2_sets["val"]], table[CONSTANT_VELOCITY][av2_sets["val"]]
     assert cv["agents"] == model["agents"] > 4  # focal + scored tracks, as the model was scored on
-    # the run's history (10 steps) and future (60) decide the baseline's agents and horizon
+    # the run's history (10 steps) and future (30 of the data's 60) decide the baseline's agents and horizon
     assert cv == evaluate_constant_velocity([av2_sets["val"]], scored="multi-agent", history_steps=10,
-                                            future_steps=60)[av2_sets["val"]]
+                                            future_steps=30)[av2_sets["val"]]
+    assert cv["minFDE@6"] < evaluate_constant_velocity([av2_sets["val"]], scored="multi-agent")[av2_sets["val"]][
+        "minFDE@6"]  # 3 s ahead is closer than 6 s
     change = model["minFDE@6"] / cv["minFDE@6"] - 1
     line = f"{run} on {av2_sets['val']}: minFDE@6 {model['minFDE@6']:.3f} m, {abs(change) * 100:.0f}% " \
            f"{'below' if change < 0 else 'above'} constant velocity ({cv['minFDE@6']:.3f} m)"
