@@ -104,7 +104,8 @@ demo-train:
 	@echo "demo: what these numbers mean: a $(DEMO_MODEL) of ~160k parameters, trained for minutes on 2 CPU cores on"
 	@echo "      $(DEMO_AV2_TRAIN) generated AV2 scenes (simulated traffic, not real driving). Compare the models with the"
 	@echo "      constant-velocity row (no learning), not with the paper's numbers (full datasets, GPUs, days): beating it"
-	@echo "      by a wide margin is learning; pre-trained vs scratch differ within noise at this size (bench/pretrain_effect.py)."
+	@echo "      by a wide margin is learning. $(DEMO_PRETRAIN_STEPS) pre-training steps are far too few for the encoder to beat a"
+	@echo "      fresh one (measured: bench/results/demo.md); bench/pretrain_effect.py measures pre-training's effect."
 	@echo "demo: runs, PNGs and eval.json are in $(DEMO_RUNS)/; shard statistics in $(DEMO)/stats.md"
 
 demo-shards:
