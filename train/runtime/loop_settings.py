@@ -32,6 +32,7 @@ class LoopSettings:
     precision: str = "auto"  # runtime/precision.py: auto, fp32, bf16, fp16
     compile: bool = False  # torch.compile the trained module
     grad_clip_norm: float | None = None  # the recipe's gradient clipping (None: none)
+    on_nonfinite: str = "stop"  # a step with a non-finite loss or gradient: stop or skip (runtime/nonfinite.py)
 
     @classmethod
     def of(cls, config: Any, name: str) -> LoopSettings:

@@ -35,6 +35,11 @@ class Option:
     choices: tuple[str, ...] = ()  # the values a str option accepts (empty: any)
     parse: Callable[[Any], Any] | None = None  # CLI value -> option value (e.g. KEY=VALUE items -> a dict)
     cli_type: Any = None  # the CLI's type where it differs from `type` (KEY=VALUE items for a dict)
+    minimum: float | None = None  # the smallest value a number option accepts (None: any)
+    # May a resumed run be given another value? Only options that change neither what a step computes nor which
+    # samples it reads (workers, logging, checkpoints, what to do on a bad step); any other option given again on
+    # --resume must equal the run's (runtime/resume_check.py).
+    resumable: bool = False
 
     def __post_init__(self) -> None:
         if self.group not in GROUPS:
@@ -65,7 +70,21 @@ class Option:
             raise OptionError(f"{where}: {self.name} = {value!r}: {exc}") from None
         if self.choices and checked not in self.choices:
             raise OptionError(f"{where}: {self.name} must be one of {', '.join(self.choices)}, got {checked!r}")
+        self.check_bounds(checked, where)
         return checked
+
+    def check_bounds(self, value: Any, where: str) -> None:
+        """A number below `minimum` is refused, naming the option and the bound (a batch of 0 scenarios, a
+        negative seed, a checkpoint every 0 steps would fail later, deep inside a run)."""
+        if isinstance(value, list | tuple):
+            for item in value:
+                self.check_bounds(item, where)
+            return
+        if self.minimum is None or value is None or isinstance(value, bool) or not isinstance(value, int | float):
+            return
+        if value < self.minimum:
+            bound = int(self.minimum) if float(self.minimum).is_integer() else self.minimum
+            raise OptionError(f"{where}: {self.name} must be >= {bound}, got {value!r}")
 
 
 def _coerce(kind: Any, value: Any) -> Any:
@@ -122,13 +141,17 @@ class OptionSpec:
     choices: tuple[str, ...] = ()
     cli_type: Any = None
     parse: Callable[[Any], Any] | None = None
+    minimum: float | None = None
+    resumable: bool = False
 
 
 def option(default: Any = dataclasses.MISSING, *, help: str, group: str, flag: str | None = None,
            choices: tuple[str, ...] = (), cli_type: Any = None, parse: Callable[[Any], Any] | None = None,
-           default_factory: Any = dataclasses.MISSING) -> Any:
-    """A run config field that is also an option: its help and group next to its default, written once."""
-    metadata = {"option": OptionSpec(help, group, flag, choices, cli_type, parse)}
+           default_factory: Any = dataclasses.MISSING, minimum: float | None = None,
+           resumable: bool = False) -> Any:
+    """A run config field that is also an option: its help, group, bounds and resume rule next to its default,
+    written once."""
+    metadata = {"option": OptionSpec(help, group, flag, choices, cli_type, parse, minimum, resumable)}
     if default_factory is not dataclasses.MISSING:
         return dataclasses.field(default_factory=default_factory, metadata=metadata)
     return dataclasses.field(default=default, metadata=metadata)
@@ -149,5 +172,5 @@ def options_of(config: type) -> tuple[Option, ...]:
         else:
             default = None  # required (shards): no default to show
         out.append(Option(f.name, spec.help, hints[f.name], default, spec.group, spec.flag, spec.choices,
-                          spec.parse, cli_type=spec.cli_type))
+                          spec.parse, cli_type=spec.cli_type, minimum=spec.minimum, resumable=spec.resumable))
     return tuple(out)

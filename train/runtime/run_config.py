@@ -33,6 +33,8 @@ RECIPE_OPTIONS = ("epochs", "lr", "weight_decay", "warmup_epochs", "warmup_start
 # What a run writes into config.json beside its options (derived when it starts): ignored when read back.
 DERIVED_KEYS = frozenset({"command", "total_steps", "steps_per_epoch", "world_size", "precision_used",
                           "init_report"})
+OUT_HELP = "Run folder (config, environment, metrics.csv, checkpoints)."
+NONFINITE_ACTIONS = ("stop", "skip")  # --on-nonfinite (runtime/nonfinite.py)
 SHARDS_HELP = ("Shard set: a folder (searched for manifest.json), a manifest path or an http(s)/s3/gs URL. Repeat "
                "to mix several sets (all shuffled together).")
 
@@ -55,23 +57,23 @@ def parse_model_options(items: list[str] | None) -> dict[str, Any]:
     return options
 
 
-def _schedule(default: Any, help: str) -> Any:
-    return option(default, help=help, group="optimiser")
+def _schedule(default: Any, help: str, minimum: float | None = 0) -> Any:
+    return option(default, help=help, group="optimiser", minimum=minimum)
 
 
 @dataclass
 class RunConfig:
     command: ClassVar[str] = "run"
 
-    shards: list[str] = option(help=SHARDS_HELP, group="data", flag="--shards")
-    out: str = option("runs/run", help="Run folder (config, environment, metrics.csv, checkpoints).",
-                      group="runtime")
+    # --shards may be given again on --resume (the sets moved): the checkpoint's shard-set digests decide
+    shards: list[str] = option(help=SHARDS_HELP, group="data", flag="--shards", resumable=True)
+    out: str = option("runs/run", help=OUT_HELP, group="runtime", resumable=True)
     model: str = option("hivt64", help="Backbone preset, e.g. hivt64, qcnet32 (`sp-train models`).", group="model")
     history_steps: int | None = option(None, help="Window length H in steps (default: the model preset's, HiVT 20).",
-                                       group="model")
-    epochs: int | None = _schedule(None, "Epochs over the shards (default: the model's recipe).")
-    max_steps: int | None = _schedule(None, "Cap the run at this many steps (schedules span it).")
-    batch_size: int = _schedule(32, "Scenarios per step per process.")
+                                       group="model", minimum=1)
+    epochs: int | None = _schedule(None, "Epochs over the shards (default: the model's recipe).", minimum=1)
+    max_steps: int | None = _schedule(None, "Cap the run at this many steps (schedules span it).", minimum=1)
+    batch_size: int = _schedule(32, "Scenarios per step per process.", minimum=1)
     lr: float | None = _schedule(None, "AdamW peak learning rate (default: the model's recipe).")
     weight_decay: float | None = _schedule(
         None, "AdamW weight decay, never on norms, biases, embeddings (default: the model's recipe).")
@@ -84,28 +86,66 @@ class RunConfig:
         None, "Ramp the weight decay linearly to this over the run (decay group only).")
     grad_clip_norm: float | None = _schedule(
         None, "Clip the gradients' total L2 norm to this (default: the model's recipe; most clip nothing).")
-    seed: int = option(0, help="Seed of the shard order, the window draws and the weights.", group="runtime")
-    workers: int = option(2, help="DataLoader worker processes per rank.", group="data")
-    shuffle_buffer: int = option(64, help="Samples shuffled together within the epoch order.", group="data")
-    skip_corrupt: bool = option(False, help="Skip and count corrupt samples.", group="data")
-    checkpoint_every: int = option(500, help="Checkpoint every N steps (and at the end).", group="runtime")
-    log_every: int = option(10, help="Log a metrics row every N steps.", group="runtime")
-    device: str = option("auto", help="auto (GPU if any), cpu or cuda.", group="runtime")
+    seed: int = option(0, help="Seed of the shard order, the window draws and the weights.", group="runtime",
+                       minimum=0)
+    workers: int = option(2, help="DataLoader worker processes per rank.", group="data", minimum=0, resumable=True)
+    shuffle_buffer: int = option(64, help="Samples shuffled together within the epoch order.", group="data",
+                                 minimum=1)
+    skip_corrupt: bool = option(False, help="Skip and count corrupt samples.", group="data", resumable=True)
+    checkpoint_every: int = option(500, help="Checkpoint every N steps (and at the end).", group="runtime",
+                                   minimum=1, resumable=True)
+    log_every: int = option(10, help="Log a metrics row every N steps.", group="runtime", minimum=1,
+                            resumable=True)
+    on_nonfinite: str = option(
+        "stop", help="A step whose loss or gradients are not finite (NaN, inf): stop the run there, naming the step "
+        "and its scenarios, or skip its update (no weight changes; counted, named in summary.json) and go on.",
+        group="runtime", choices=NONFINITE_ACTIONS, resumable=True)
+    device: str = option("auto", help="auto (GPU if any), cpu or cuda.", group="runtime", resumable=True)
     precision: str = option(
         "auto", help="auto (bf16 on a GPU that supports it, fp32 on the CPU), fp32, bf16 or fp16 (with a gradient "
         "scaler). Autocast for the forward pass; losses and normalisation statistics stay fp32; TF32 matmuls on "
         "Ampere+.", group="runtime", choices=PRECISIONS)
     compile: bool = option(False, help="torch.compile the trained module (dynamic shapes; first steps compile).",
-                           group="runtime")
+                           group="runtime", resumable=True)
     model_options: dict[str, Any] = option(
         help="Backbone constructor option KEY=VALUE, repeatable (e.g. lane_spacing_m=5, dropout=0.0); values are "
         "read as JSON when they parse, else as strings.", group="model", flag="--model-option",
         cli_type=list[str], parse=parse_model_options, default_factory=dict)
 
+    def __post_init__(self) -> None:
+        """A config built in code is checked as the CLI and config files check theirs (bounds, choices)."""
+        for item in self.options():
+            value = getattr(self, item.name)
+            item.check_bounds(value, f"sp-train {self.command} options")
+            if item.choices and value is not None and value not in item.choices:
+                raise OptionError(f"sp-train {self.command} options: {item.name} must be one of "
+                                  f"{', '.join(item.choices)}, got {value!r}")
+
     @classmethod
     def options(cls) -> tuple[Option, ...]:
         """This command's options, in declaration order (the CLI and config files are read against them)."""
         return options_of(cls)
+
+    def run_options(self) -> tuple[Option, ...]:
+        """Every option of this run (a pre-training run adds its objective's)."""
+        return self.options()
+
+    def resumed_in(self: Config, resume: str | Path) -> Config:
+        """A copy that writes into the run folder of `resume` (a folder or one of its checkpoints), wherever its
+        config.json says the run was started: a copied or moved run is resumed where it is now."""
+        from smartpretrain.train.runtime.run_folder import run_folder_of
+
+        return dataclasses.replace(self, out=str(run_folder_of(resume)))
+
+    def check_resume(self, stored_now: Mapping[str, Any]) -> None:
+        """Refuse to resume the run in `out` (with checkpoints) with options other than its config.json's, except
+        the resumable ones; `stored_now` is what this invocation would store (runtime/resume_check.py)."""
+        from smartpretrain.train.runtime.resume_check import check_resumed_options
+        from smartpretrain.train.runtime.run_folder import RunFolder
+
+        folder = RunFolder(self.out)
+        if folder.has_checkpoint():
+            check_resumed_options(folder.read_config(), stored_now, self.run_options(), self.out)
 
     def with_recipe(self: Config) -> Config:
         """A copy whose unset schedule options come from the model's recipe for this command."""

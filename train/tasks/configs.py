@@ -15,8 +15,8 @@ from typing import TYPE_CHECKING, Any, ClassVar
 
 from smartpretrain.train.runtime.objective_plugin import ObjectivePlugin
 from smartpretrain.train.runtime.objectives import OBJECTIVES, get_objective
-from smartpretrain.train.runtime.options import OptionError, option
-from smartpretrain.train.runtime.run_config import RunConfig
+from smartpretrain.train.runtime.options import Option, OptionError, option
+from smartpretrain.train.runtime.run_config import OUT_HELP, RunConfig
 
 if TYPE_CHECKING:
     from smartpretrain.train.backbones import Backbone
@@ -34,11 +34,10 @@ class PretrainConfig(RunConfig):
 
     command: ClassVar[str] = "pretrain"
 
-    out: str = option("runs/pretrain", help="Run folder (config, environment, metrics.csv, checkpoints).",
-                      group="runtime")
+    out: str = option("runs/pretrain", help=OUT_HELP, group="runtime", resumable=True)
     weights: list[float] | None = option(
         None, help="One weight per --shards (share of each epoch's samples); default: mix by size.", group="data",
-        flag="--weight")
+        flag="--weight", minimum=0)
     # Which pre-training (a registered objective: SmartPretrain's TCL + TRL on window pairs by default) and its own
     # options (None or missing ones: the objective's defaults).
     objective: str = option(DEFAULT_OBJECTIVE, help="The pre-training objective (listed below with its options).",
@@ -48,17 +47,21 @@ class PretrainConfig(RunConfig):
     # `probe_every` steps and at the end, into metrics.csv and TensorBoard; 0 = off.
     probe_every: int = option(
         0, help="Probe the online encoder (as `sp-train probe`) at step 0, every N steps and at the end, into "
-        "metrics.csv and TensorBoard (probe/...); 0 = off.", group="probes")
+        "metrics.csv and TensorBoard (probe/...); 0 = off.", group="probes", minimum=0, resumable=True)
     probe_shards: list[str] | None = option(
-        None, help="Held-out shards the probes read (repeatable; not the training shards).", group="probes")
+        None, help="Held-out shards the probes read (repeatable; not the training shards).", group="probes",
+        resumable=True)
     probe_scenarios: int = option(DEFAULT_PROBE_SCENARIOS, help="Held-out scenarios the probes read.",
-                                  group="probes")
+                                  group="probes", minimum=2, resumable=True)
     probe_batch_size: int = option(
         DEFAULT_PROBE_BATCH, help="Scenarios per retrieval batch of the probes (its candidates: it sets chance).",
-        group="probes")
+        group="probes", minimum=2, resumable=True)
 
     def plugin(self) -> ObjectivePlugin:
         return get_objective(self.objective)
+
+    def run_options(self) -> tuple[Option, ...]:
+        return (*self.options(), *self.plugin().options)
 
     def objective_settings(self) -> dict[str, Any]:
         """Every option of the run's objective: the given ones checked, the others at their defaults."""
@@ -140,15 +143,14 @@ class FinetuneConfig(RunConfig):
 
     command: ClassVar[str] = "finetune"
 
-    out: str = option("runs/finetune", help="Run folder (config, environment, metrics.csv, checkpoints).",
-                      group="runtime")
+    out: str = option("runs/finetune", help=OUT_HELP, group="runtime", resumable=True)
     model: str = option("hivt64", help="Backbone preset (the encoder file's, when --init).", group="model")
     history_steps: int | None = option(None, help="History steps (default: the encoder file's, else the preset's).",
-                                       group="model")
-    seed: int = option(0, help="Seed of the shard order and the initialisation.", group="runtime")
+                                       group="model", minimum=1)
+    seed: int = option(0, help="Seed of the shard order and the initialisation.", group="runtime", minimum=0)
     init: str | None = option(
         None, help="Encoder weights from `sp-train export-encoder`; without it the model trains from scratch.",
         group="model")
     future_steps: int | None = option(
         None, help="Predicted steps (default: the data's steps after the current step: AV1 30, AV2 60, WOMD 80).",
-        group="model")
+        group="model", minimum=1)
