@@ -9,7 +9,9 @@
 Checkpoints are plain dicts of tensors and Python scalars, written to a temporary name and renamed, so a kill
 never leaves a checkpoint that looks complete but is not; they load with `torch.load(weights_only=True)`. A file
 damaged later (a truncated copy, a full disk) is named in the error; when it is `last.pt`, the newest intact
-`step-*.pt` is used instead, with a warning naming both. Problems with a folder or a checkpoint raise
+`step-*.pt` is used instead, with a warning naming both. A write that fails (a full disk) removes its temporary
+file and names the file and the filesystem; temporary files a killed writer left behind are removed when the
+run is resumed or started again (`remove_stale_temporaries`). Problems with a folder or a checkpoint raise
 `RunFolderError`, whose message names the path and the reason (the CLI prints it as one line).
 """
 
@@ -23,13 +25,15 @@ import platform
 import subprocess
 import sys
 import zipfile
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from importlib import metadata
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
+from smartpretrain.schema.setio import describe_os_error
 
 CHECKPOINT_FORMAT = "smartpretrain.checkpoint"
 
@@ -68,10 +72,35 @@ def environment() -> dict[str, str]:
     }
 
 
+TEMPORARY_MARK = ".tmp"  # in the names of files being written: `.NAME.tmp-PID` (never a complete file)
+
+
+@contextmanager
+def writing(path: Path, tmp: Path | None = None) -> Iterator[None]:
+    """A write of `path` (through `tmp`): an OSError (a full disk, a folder that vanished) removes `tmp` and
+    becomes a RunFolderError naming `path` and, for a full disk, the filesystem and what is left on it."""
+    try:
+        yield
+    except OSError as exc:
+        if tmp is not None:
+            tmp.unlink(missing_ok=True)
+        raise RunFolderError(describe_os_error(exc, path, writing=True)) from exc
+
+
 def _atomic_write_text(path: Path, text: str) -> None:
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+    with writing(path, tmp):
+        tmp.write_text(text)
+        os.replace(tmp, path)
+
+
+def _save_tensors(state: dict[str, Any], tmp: Path, path: Path) -> None:
+    """torch.save through a Python file, so that a full disk is an OSError of the write (torch's own file writer
+    turns it into a RuntimeError that names no file), then the rename to `path`."""
+    with writing(path, tmp):
+        with open(tmp, "wb") as handle:
+            torch.save(state, handle)
+        os.replace(tmp, path)
 
 
 class RunFolder:
@@ -102,6 +131,20 @@ class RunFolder:
 
     def has_checkpoint(self) -> bool:
         return bool(self.checkpoint_files())
+
+    def remove_stale_temporaries(self) -> list[Path]:
+        """Remove the temporary files (`.NAME.tmp-PID`, `.metrics.csv.tmp`) a killed or failed writer left in
+        the folder and in checkpoints/ (only one process writes a run folder: none of them is being written now);
+        returns what was removed, for the caller to say."""
+        removed = []
+        for folder in (self.path, self.checkpoints):
+            if not folder.is_dir():
+                continue
+            for stale in sorted({*folder.glob(f".*{TEMPORARY_MARK}*"), *folder.glob(".write-check-*")}):
+                if stale.is_file():
+                    stale.unlink(missing_ok=True)
+                    removed.append(stale)
+        return removed
 
     def prepare(self) -> None:
         """Create the folder (and checkpoints/) and check that it takes files, before any work is done: a path that
@@ -138,6 +181,10 @@ class RunFolder:
         """Append one metrics row (the header is written with the first row). A row with columns the file lacks
         (the first probe row, a run resumed by a version that logs more) rewrites the file with the union of both;
         a row with fewer (training rows between probe rows) leaves the other cells empty."""
+        with writing(self.metrics_path):
+            self._log(row)
+
+    def _log(self, row: dict[str, float | int | str]) -> None:
         new = not self.metrics_path.exists() or self.metrics_path.stat().st_size == 0
         fields = list(row)
         if not new:
@@ -157,11 +204,12 @@ class RunFolder:
 
     def _rewrite_metrics(self, rows: list[dict], fields: list[str]) -> None:
         tmp = self.metrics_path.with_name(".metrics.csv.tmp")
-        with tmp.open("w", newline="") as f:
-            writer = csv.DictWriter(f, fieldnames=fields, restval="")
-            writer.writeheader()
-            writer.writerows(rows)
-        os.replace(tmp, self.metrics_path)
+        with writing(self.metrics_path, tmp):
+            with tmp.open("w", newline="") as f:
+                writer = csv.DictWriter(f, fieldnames=fields, restval="")
+                writer.writeheader()
+                writer.writerows(rows)
+            os.replace(tmp, self.metrics_path)
 
     def metrics(self) -> list[dict[str, str]]:
         if not self.metrics_path.exists():
@@ -183,16 +231,35 @@ class RunFolder:
         self.checkpoints.mkdir(parents=True, exist_ok=True)
         state = {"format": CHECKPOINT_FORMAT, "step": int(step), **state}
         path = self.checkpoints / f"step-{step:06d}.pt"
-        tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-        torch.save(state, tmp)
-        os.replace(tmp, path)
-        last_tmp = self.checkpoints / f".last.pt.tmp-{os.getpid()}"
+        _save_tensors(state, path.with_name(f".{path.name}{TEMPORARY_MARK}-{os.getpid()}"), path)
+        last = self.checkpoints / "last.pt"
+        last_tmp = self.checkpoints / f".last.pt{TEMPORARY_MARK}-{os.getpid()}"
+        last_tmp.unlink(missing_ok=True)
         try:
             os.link(path, last_tmp)
         except OSError:
-            torch.save(state, last_tmp)
-        os.replace(last_tmp, self.checkpoints / "last.pt")
+            _save_tensors(state, last_tmp, last)
+            return path
+        with writing(last, last_tmp):
+            os.replace(last_tmp, last)
         return path
+
+
+def run_folder_of(run: Path | str) -> Path:
+    """The run folder of a run folder or of one of its checkpoint files (RUN/checkpoints/x.pt)."""
+    run = Path(run)
+    return run if run.is_dir() else run.parent.parent
+
+
+def load_tensors(path: Path, what: str) -> Any:
+    """`torch.load(weights_only=True)` of a file this package wrote (a checkpoint, an encoder file); a truncated,
+    damaged or foreign file raises RunFolderError naming it (torch's own message names no file)."""
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except (RuntimeError, EOFError, OSError, ValueError, pickle.UnpicklingError, zipfile.BadZipFile) as exc:
+        reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        reason = reason.split(". ")[0]  # torch's zip errors go on with advice about corrupted files
+        raise RunFolderError(f"{path}: not a readable {what} (truncated or damaged?): {reason}") from exc
 
 
 def read_checkpoint(path: Path | str) -> dict[str, Any]:
@@ -201,12 +268,7 @@ def read_checkpoint(path: Path | str) -> dict[str, Any]:
     path = Path(path)
     if not path.is_file():
         raise RunFolderError(f"{path}: no checkpoint there")
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-    except (RuntimeError, EOFError, OSError, ValueError, pickle.UnpicklingError, zipfile.BadZipFile) as exc:
-        reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        reason = reason.split(". ")[0]  # torch's zip errors go on with advice about corrupted files
-        raise RunFolderError(f"{path}: not a readable checkpoint (truncated or damaged?): {reason}") from exc
+    state = load_tensors(path, "checkpoint")
     if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
         raise RunFolderError(f"{path}: not a SmartPretrain checkpoint")
     return state

@@ -15,9 +15,15 @@ from typing import Any
 
 import torch
 from smartpretrain.train.backbones import Backbone
+from smartpretrain.train.runtime.run_folder import RunFolderError, load_tensors
 
 ENCODER_FORMAT = "smartpretrain.encoder"
 ENCODER_FILE = "encoder.pt"  # its name inside a folder (`sp-train import-checkpoint`'s run folders)
+
+
+class EncoderFileError(RunFolderError, ValueError):
+    """An encoder file that cannot be read or does not fit the backbone; the message names the file and why (a
+    RunFolderError: one CLI line; a ValueError, as these errors always were)."""
 
 
 @dataclass
@@ -38,18 +44,22 @@ def write_encoder(payload: dict[str, Any], out: Path | str) -> Path:
 
 
 def read_encoder(path: Path | str) -> dict:
-    """An encoder file, or a folder holding one as ENCODER_FILE (what `sp-train import-checkpoint` writes)."""
-    from smartpretrain.train.runtime.run_folder import RunFolderError
-
+    """An encoder file, or a folder holding one as ENCODER_FILE (what `sp-train import-checkpoint` writes); a
+    missing, truncated or foreign file is a RunFolderError naming it."""
     path = Path(path)
     if path.is_dir():
         if not (path / ENCODER_FILE).is_file():
-            raise RunFolderError(f"{path}: a folder without {ENCODER_FILE}; give an encoder file from `sp-train "
+            raise EncoderFileError(f"{path}: a folder without {ENCODER_FILE}; give an encoder file from `sp-train "
                                  f"export-encoder` or a folder from `sp-train import-checkpoint`")
         path = path / ENCODER_FILE
-    payload = torch.load(path, map_location="cpu", weights_only=True)
+    if not path.is_file():
+        raise EncoderFileError(f"{path}: no encoder file there")
+    try:
+        payload = load_tensors(path, "encoder file")
+    except RunFolderError as exc:
+        raise EncoderFileError(str(exc)) from exc
     if not isinstance(payload, dict) or payload.get("format") != ENCODER_FORMAT:
-        raise ValueError(f"{path} is not a SmartPretrain encoder file (made by `sp-train export-encoder`)")
+        raise EncoderFileError(f"{path}: not a SmartPretrain encoder file (made by `sp-train export-encoder`)")
     return payload
 
 
@@ -61,6 +71,6 @@ def load_encoder(backbone: Backbone, path: Path | str) -> LoadReport:
     try:
         missing, unexpected = backbone.load_encoder_state_dict(weights)
     except ValueError as exc:
-        raise ValueError(f"{path} (model {payload['model']!r}, H={payload['history_steps']}) does not fit this "
-                         f"backbone: {exc}") from exc
+        raise EncoderFileError(f"{path} (model {payload['model']!r}, H={payload['history_steps']}) does not fit this "
+                             f"backbone: {exc}") from exc
     return LoadReport(loaded=sorted(k for k in weights if k in own), missing=missing, unexpected=unexpected)

@@ -6,7 +6,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from smartpretrain.train.runtime.objective_plugin import EncoderExport
-from smartpretrain.train.runtime.run_folder import RunFolder, load_checkpoint
+from smartpretrain.train.runtime.run_folder import RunFolder, load_checkpoint, run_folder_of
 from smartpretrain.train.tasks.configs import PretrainConfig
 from smartpretrain.train.tasks.encoder_file import (  # noqa: F401 (the file's API, re-exported where it always was)
     ENCODER_FORMAT,
@@ -15,12 +15,6 @@ from smartpretrain.train.tasks.encoder_file import (  # noqa: F401 (the file's A
     read_encoder,
     write_encoder,
 )
-
-
-def run_folder_of(run: Path | str) -> Path:
-    """The run folder of a run folder or of one of its checkpoint files (RUN/checkpoints/x.pt)."""
-    run = Path(run)
-    return run if run.is_dir() else run.parent.parent
 
 
 def exported(run: Path | str, branch: str = "auto") -> tuple[dict, EncoderExport]:
