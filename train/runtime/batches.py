@@ -32,6 +32,15 @@ class StepBatch:
     skipped: dict[str, int]
     corrupt: list[tuple[str, str | None, str]] = field(default_factory=list)  # (shard, key or None, reason)
     error: BaseException | None = None  # a data error raised where this batch was made (re-raised by the loop)
+    scenario_ids: list[str] = field(default_factory=list)  # of the items trained on (a bad step names them)
+
+
+def scenario_id_of(item: Any) -> str:
+    """The scenario a training item comes from: a Scenario's own id, a window pair's (its anchor's)."""
+    found = getattr(item, "scenario_id", None)
+    if found is None:
+        found = getattr(getattr(item, "anchor", None), "scenario_id", None)
+    return "?" if found is None else str(found)
 
 
 @dataclass(frozen=True)
@@ -78,4 +87,4 @@ class SkippingCollate:
         if failure is not None:
             return StepBatch(None, len(items), dict(skipped), corrupt, failure.error)
         batch = self.collate(kept) if kept else None
-        return StepBatch(batch, len(items), dict(skipped), corrupt)
+        return StepBatch(batch, len(items), dict(skipped), corrupt, scenario_ids=[scenario_id_of(i) for i in kept])

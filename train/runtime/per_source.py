@@ -54,8 +54,9 @@ class SourceTally:
         self.sums: dict[str, torch.Tensor] = {}
         self.counts: dict[str, torch.Tensor] = {}
 
-    def add(self, losses: Mapping[str, torch.Tensor]) -> None:
-        """Add one step's per-source terms (device tensors; nothing is read back here)."""
+    def add(self, losses: Mapping[str, torch.Tensor], bad: torch.Tensor | None = None) -> None:
+        """Add one step's per-source terms (device tensors; nothing is read back here). `bad` (a 0-d bool on the
+        device): the step was skipped as non-finite (runtime/nonfinite.py), so its terms count as none."""
         for key, value in losses.items():
             for prefix, store in ((SUM_PREFIX, self.sums), (COUNT_PREFIX, self.counts)):
                 if not key.startswith(prefix):
@@ -64,7 +65,8 @@ class SourceTally:
                     raise ValueError(f"{key}: {tuple(value.shape)} values for the run's {len(self.sources)} "
                                      f"sources ({', '.join(self.sources)})")
                 term = key[len(prefix):]
-                store[term] = value.detach() if term not in store else store[term] + value.detach()
+                value = value.detach() if bad is None else torch.where(bad, 0.0, value.detach())
+                store[term] = value if term not in store else store[term] + value
 
     def row(self, layout: Launch) -> dict[str, float]:
         """`<term>/<dataset>` and `count/<dataset>` since the last row, over all ranks; then starts again. The host

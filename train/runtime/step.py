@@ -8,24 +8,33 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import torch
+from smartpretrain.train.runtime.nonfinite import NonFiniteGuard
 from smartpretrain.train.runtime.objective import Objective
 from smartpretrain.train.runtime.precision import Precision
 from torch import nn
 
 
 def train_step(objective: Objective, trained: nn.Module, batch: Any, device: torch.device, precision: Precision,
-               optimizer: torch.optim.Optimizer, grad_clip_norm: float | None = None) -> dict[str, torch.Tensor]:
+               optimizer: torch.optim.Optimizer, grad_clip_norm: float | None = None,
+               guard: NonFiniteGuard | None = None) -> dict[str, torch.Tensor]:
     """One optimizer step on a batch: move, forward and losses under autocast, backward, gradient clipping when the
-    recipe asks for it, optimizer step (through the fp16 gradient scaler). Returns the losses as tensors: no host
-    read here."""
+    recipe asks for it, optimizer step (through the fp16 gradient scaler). With a `guard`, a step whose loss or
+    gradients are not finite changes nothing (runtime/nonfinite.py; its codes in `guard.last`). Returns the
+    losses as tensors: no host read here."""
     moved = objective.move(batch, device)
+    if guard is not None:
+        guard.before_forward()
     with precision.autocast():
         losses = objective.losses(trained, moved)
     optimizer.zero_grad(set_to_none=True)
     precision.backward(losses["loss"])
+    codes = guard.check(losses["loss"], optimizer) if guard is not None else None
     if grad_clip_norm is not None:
         precision.clip_grad_norm(optimizer, grad_clip_norm)
-    precision.step(optimizer)
+    if guard is not None and codes is not None:
+        guard.optimizer_step(optimizer, codes)
+    else:
+        precision.step(optimizer)
     return losses
 
 
