@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import os
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
-from typing import Annotated
+from pathlib import Path
+from typing import Annotated, Any
 
 import typer
 from smartpretrain.train.runtime.options import OptionError
-from smartpretrain.train.runtime.run_config import SHARDS_HELP, parse_model_options
+from smartpretrain.train.runtime.run_config import SHARDS_HELP, RunConfig, parse_model_options
 from smartpretrain.train.tasks.scoring import SCORED_SETS
 
 
@@ -26,18 +27,35 @@ def clear_errors() -> Iterator[None]:
     code keep their traceback."""
     from smartpretrain.schema.plugins import PluginError
     from smartpretrain.train.runtime.batches import DATA_ERRORS
+    from smartpretrain.train.runtime.nonfinite import NonFiniteStop
     from smartpretrain.train.runtime.objective_plugin import UnsupportedBackbone
     from smartpretrain.train.runtime.run_folder import RunFolderError
     from smartpretrain.train.runtime.trainer import TrainingError
 
     try:
         yield
-    except (*DATA_ERRORS, RunFolderError, TrainingError, UnsupportedBackbone, OptionError, PluginError,
-            OSError) as exc:
+    except (*DATA_ERRORS, RunFolderError, TrainingError, NonFiniteStop, UnsupportedBackbone,
+            OptionError, PluginError, OSError) as exc:
         rank = os.environ.get("RANK")
         where = f"rank {rank}: " if rank is not None and int(os.environ.get("WORLD_SIZE", "1")) > 1 else ""
         typer.echo(f"error: {where}{exc}", err=True)
         raise typer.Exit(1) from exc
+
+
+def resumed_config(config_class: type[RunConfig], resume: Path, given: Mapping[str, Any]) -> RunConfig:
+    """The config of `--resume RUN` with the options given on the command line on top of the run's config.json:
+    pretrain() / finetune() refuse those that differ from the run's but may not change (resume_check.py). The run
+    is continued in RUN, the folder given, whatever its config.json's `out` says; another --out is refused."""
+    from smartpretrain.train.runtime.run_folder import RunFolder, run_folder_of
+
+    folder = run_folder_of(resume)
+    if "out" in given and Path(given["out"]).resolve() != folder.resolve():
+        raise typer.BadParameter(f"a resumed run is continued in its own folder ({folder}); leave --out out",
+                                 param_hint="--out")
+    with clear_errors():
+        stored = RunFolder(folder).read_config()
+        return config_class.from_options({**stored, **given, "out": str(folder)}, where=str(folder / "config.json"),
+                                         strict=False)
 
 
 def refuse_used_out(out: str) -> None:

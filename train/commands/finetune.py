@@ -8,7 +8,13 @@ from pathlib import Path
 from typing import Any
 
 import typer
-from smartpretrain.train.commands.common import check_tensorboard, clear_errors, is_main_process, refuse_used_out
+from smartpretrain.train.commands.common import (
+    check_tensorboard,
+    clear_errors,
+    is_main_process,
+    refuse_used_out,
+    resumed_config,
+)
 from smartpretrain.train.commands.run_options import config_option, layered, run_command
 from smartpretrain.train.runtime.options import OptionError
 from smartpretrain.train.tasks.configs import FinetuneConfig
@@ -22,7 +28,7 @@ def fixed_parameters() -> list[inspect.Parameter]:
     return [
         config_option(),
         inspect.Parameter("resume", keyword, annotation=Path | None, default=typer.Option(
-            None, help="Continue a fine-tuning run (its folder).")),
+            None, help="Continue a fine-tuning run in its folder, with its stored options (as pretrain --resume).")),
         inspect.Parameter("progress", keyword, annotation=bool, default=typer.Option(
             True, "--progress/--no-progress", help="tqdm progress bar.")),
         inspect.Parameter("tensorboard", keyword, annotation=bool | None, default=typer.Option(
@@ -34,13 +40,17 @@ def fixed_parameters() -> list[inspect.Parameter]:
 
 def new_config(file: Path | None, given: dict[str, Any]) -> FinetuneConfig:
     """The config of a new run: defaults < --config < flags; with --init, the model and its options are the
-    encoder file's (the run's --model-option values on top)."""
+    encoder file's (the run's --model-option values on top; another --model is refused, naming both)."""
     values = layered(FinetuneConfig, file, given, FinetuneConfig.options())
     if values.get("init") is not None:
         from smartpretrain.train.tasks.encoder_file import read_encoder
 
         with clear_errors():
             encoder = read_encoder(values["init"])
+        if values.get("model") is not None and values["model"] != encoder["model"]:
+            raise typer.BadParameter(f"{values['model']}, but --init {values['init']} holds a {encoder['model']} "
+                                     f"encoder: give --model {encoder['model']}, or leave --model out to take the "
+                                     f"encoder's", param_hint="--model")
         values["model"] = str(encoder["model"])
         values["model_options"] = {**encoder.get("model_options", {}), **(values.get("model_options") or {})}
     try:
@@ -58,8 +68,7 @@ def run(*, config: Path | None, resume: Path | None, progress: bool, tensorboard
         if config is not None:
             raise typer.BadParameter("--resume continues a run with its stored config; --config starts a new one",
                                      param_hint="--config")
-        with clear_errors():
-            run_config = FinetuneConfig.from_run(resume)
+        run_config = resumed_config(FinetuneConfig, resume, given)
     else:
         if "shards" not in given and config is None:
             raise typer.BadParameter("give at least one --shards", param_hint="--shards")

@@ -9,7 +9,13 @@ from typing import Any
 
 import typer
 from smartpretrain.schema.plugins import PluginError
-from smartpretrain.train.commands.common import check_tensorboard, clear_errors, is_main_process, refuse_used_out
+from smartpretrain.train.commands.common import (
+    check_tensorboard,
+    clear_errors,
+    is_main_process,
+    refuse_used_out,
+    resumed_config,
+)
 from smartpretrain.train.commands.run_options import config_option, layered, objective_options, run_command
 from smartpretrain.train.runtime.objectives import OBJECTIVES
 from smartpretrain.train.runtime.options import OptionError
@@ -29,8 +35,10 @@ def fixed_parameters() -> list[inspect.Parameter]:
     return [
         config_option(),
         inspect.Parameter("resume", keyword, annotation=Path | None, default=typer.Option(
-            None, help="Continue a run: its folder (last checkpoint) or a checkpoint file. Its stored config is "
-            "used; other options are ignored.")),
+            None, help="Continue a run in its folder (from its last checkpoint, or from a checkpoint file of it), "
+            "with its stored options: an option given again must have the run's value, except --workers, "
+            "--log-every, --checkpoint-every, --on-nonfinite, --skip-corrupt, --device, --compile, the probes and "
+            "where --shards are (their contents are checked).")),
         inspect.Parameter("stop_after_steps", keyword, annotation=int | None, default=typer.Option(
             None, help="Leave after N steps with a checkpoint (schedules unchanged; --resume goes on).")),
         inspect.Parameter("progress", keyword, annotation=bool, default=typer.Option(
@@ -69,7 +77,6 @@ def new_config(file: Path | None, given: dict[str, Any]) -> PretrainConfig:
 
 def run(*, config: Path | None, resume: Path | None, stop_after_steps: int | None, progress: bool,
         tensorboard: bool | None, given: dict[str, Any]) -> None:
-    from smartpretrain.train.tasks.export import run_folder_of
     from smartpretrain.train.tasks.pretrain import pretrain
 
     to_tensorboard = check_tensorboard(tensorboard)
@@ -77,8 +84,7 @@ def run(*, config: Path | None, resume: Path | None, stop_after_steps: int | Non
         if config is not None:
             raise typer.BadParameter("--resume continues a run with its stored config; --config starts a new one",
                                      param_hint="--config")
-        with clear_errors():
-            run_config = PretrainConfig.from_run(run_folder_of(resume))
+        run_config = resumed_config(PretrainConfig, resume, given)
     else:
         if "shards" not in given and config is None:
             raise typer.BadParameter("give at least one --shards", param_hint="--shards")

@@ -3,7 +3,9 @@
 
 loop.py's docstring is the contract this class keeps: one item per scenario and exact stream positions, the same
 number of steps on every rank with one agreement all-reduce per step, step seeds for exact resume, no host read
-inside a step except on the steps that log, skips counted and named.
+inside a step except on the steps that log, skips counted and named; a step with a non-finite loss or gradient
+changes nothing and stops the run or is skipped (nonfinite.py); a resume refuses changed shard sets
+(resume_check.py) and writes into the folder it resumes.
 """
 
 from __future__ import annotations
@@ -23,11 +25,13 @@ from smartpretrain.train.runtime.batches import CarryErrors, SkippingCollate, St
 from smartpretrain.train.runtime.launch import Launch, all_true, gather_objects, mean_over_ranks
 from smartpretrain.train.runtime.loop_settings import LoopSettings, loader_seed, schedule_length, step_seed
 from smartpretrain.train.runtime.metrics_sink import MetricsSink, run_sink
+from smartpretrain.train.runtime.nonfinite import NonFiniteGuard
 from smartpretrain.train.runtime.objective import Objective
 from smartpretrain.train.runtime.observer import StepObserver
 from smartpretrain.train.runtime.optim import build_optimizer
 from smartpretrain.train.runtime.per_source import SourceTally
 from smartpretrain.train.runtime.precision import Precision, enable_tf32, resolve_precision
+from smartpretrain.train.runtime.resume_check import shard_set_changes, shard_set_records
 from smartpretrain.train.runtime.run_folder import RunFolder, RunFolderError, load_checkpoint
 from smartpretrain.train.runtime.skips import SkipRecords
 from smartpretrain.train.runtime.step import Timing, logged_scalars, train_step
@@ -70,6 +74,7 @@ class Trainer:
             [self.model], lr=settings.lr, weight_decay=settings.weight_decay, total_steps=self.total_steps,
             warmup_steps=self.warmup, warmup_start_lr=settings.warmup_start_lr, final_lr=settings.final_lr,
             final_weight_decay=settings.final_weight_decay, fused=layout.device.type == "cuda")
+        self.guard = NonFiniteGuard(self.model, self.precision, layout, settings.on_nonfinite)
         self.steps_done, self.epoch, self.samples_before = 0, 0, 0
         self.restored: dict[str, Any] = {}
         self.last: dict[str, float] = {}
@@ -100,6 +105,7 @@ class Trainer:
 
     def _load(self, resume: Any) -> None:
         state = load_checkpoint(resume, warn=self.warn)
+        self._check_shard_sets(resume, state)
         self.model.load_state_dict(state["model"])
         self.optimizer.load_state_dict(state["optimizer"])
         self.scheduler.load_state_dict(state["scheduler"])
@@ -113,7 +119,38 @@ class Trainer:
         self.samples_before = int(own["samples"])
         self.restored = state if self.layout.is_main else {}
         if self.layout.is_main:
+            self.guard.restore(state)
+            self._remove_stale_temporaries()
+            self._update_config()
             self.run.truncate_metrics(self.steps_done)
+
+    def _check_shard_sets(self, resume: Any, state: dict[str, Any]) -> None:
+        """Refuse to resume on shard sets whose contents changed since the checkpoint (resume_check.py)."""
+        saved = state.get("shard_sets")
+        if saved is None:
+            self.warn(f"{resume}: a checkpoint from before shard-set digests: the shard sets are not checked")
+        changes = shard_set_changes(saved, shard_set_records(self.stream))
+        if changes:
+            raise RunFolderError(f"{resume}: {'; '.join(changes)}: the shards changed since step {state['step']} "
+                                 f"(re-converted or replaced?), so this resume would not continue the same run; "
+                                 f"put back the shards it was started with, or start a new run with another --out")
+
+    def _update_config(self) -> None:
+        """config.json of a resumed run names the folder it is in now (a copied or moved run) and the options that
+        may change on a resume (resume_check.py); what the run derived when it started stays."""
+        stored = self.run.read_config()
+        updated = {**stored, **self.config}
+        if updated != stored:
+            if stored.get("out") != updated.get("out"):
+                self.say(f"note: {self.run.path} was started as {stored.get('out')}; resuming it here (its "
+                         f"config.json's out updated)")
+            self.run.write_json("config.json", updated)
+
+    def _remove_stale_temporaries(self) -> None:
+        removed = self.run.remove_stale_temporaries()
+        if removed:
+            self.say(f"removed {len(removed)} temporary file(s) an interrupted write left in {self.run.path}: "
+                     f"{', '.join(p.name for p in removed)}")
 
     def _create(self, restart: bool) -> None:
         run = self.run
@@ -123,6 +160,7 @@ class Trainer:
                                  f"--resume {run.path} or choose another --out")
         if run.exists() and not restart:
             self.say(f"{run.path} holds a run that stopped before its first checkpoint: starting it again in place")
+        self._remove_stale_temporaries()
         run.create({"command": self.settings.name, **self.config, "total_steps": self.total_steps,
                     "warmup_steps": self.warmup, "steps_per_epoch": self.per_epoch,
                     "world_size": self.layout.world_size, "precision_used": self.precision.name})
@@ -193,7 +231,7 @@ class Trainer:
             self.skips.add(item)
             if not has_data:
                 continue
-            self.step(item.batch)
+            self.step(item.batch, item.scenario_ids)
             if self.observer is not None and self.observer.due(self.steps_done, self.total_steps):
                 self.observe()
             stop_here = self.stop_after_steps is not None and self.done_here >= self.stop_after_steps
@@ -222,15 +260,17 @@ class Trainer:
             raise TrainingError("another rank stopped on a data error (its message says which)")
         return (item, has_data) if more else None
 
-    def step(self, batch: Any) -> None:
+    def step(self, batch: Any, scenario_ids: list[str] | None = None) -> None:
         """One optimizer step on `batch` (seeded by the run's seed, the rank and the step), then its metrics row
-        when the step logs one."""
+        when the step logs one. A non-finite step changes nothing; `scenario_ids` (the batch's) name it."""
         self.model.train()
         torch.manual_seed(step_seed(self.settings.seed, self.layout.rank, self.steps_done + 1))
         self.decay.apply(self.steps_done)
         losses = train_step(self.objective, self.trained, batch, self.layout.device, self.precision, self.optimizer,
-                            self.settings.grad_clip_norm)
-        self.per_source.add(losses)
+                            self.settings.grad_clip_norm, guard=self.guard)
+        codes = self.guard.last
+        self.guard.note(self.steps_done + 1, list(scenario_ids or ()), codes)
+        self.per_source.add(losses, bad=codes[0] != 0)
         self.scheduler.step()
         extra = self.objective.after_step(self.steps_done + 1, self.total_steps)
         self.steps_done += 1
@@ -245,11 +285,14 @@ class Trainer:
         """A metrics row: the only host reads of the loop's steps; under DDP each rank's loss is its share of the
         global one: log the global values."""
         layout, skips = self.layout, self.skips
+        self.guard.read()  # a bad step since the last row: stop here (before the row), or count it
         counted = {**logged_scalars(losses), "skipped": float(sum(skips.counts.values())),
                    "skipped_corrupt": float(skips.corrupt_total)}
         self.unlogged = None
         summed = mean_over_ranks(counted, layout, summed=("num_agents", "skipped", "skipped_corrupt"))
         skipped_now = {k: int(summed.pop(k)) for k in ("skipped", "skipped_corrupt")}
+        if self.guard.total:  # a column from the first skipped step on (the same total on every rank)
+            skipped_now["skipped_steps"] = self.guard.total
         self.last = summed
         rate = (self.samples - self.samples_before) / max(1e-9, time.perf_counter() - self.started) * layout.world_size
         self.bar.set_postfix({**{k: f"{v:.3f}" for k, v in self.last.items() if k != "num_agents"},
@@ -265,30 +308,36 @@ class Trainer:
     # --- checkpoint, finish -------------------------------------------------------------------------------------
 
     def checkpoint(self, consumed_in_epoch: int) -> None:
-        """Weights, optimizer, schedules and every rank's stream position (a collective: all ranks call it)."""
+        """Weights, optimizer, schedules and every rank's stream position (a collective: all ranks call it); never
+        after a step `--on-nonfinite stop` stops at."""
+        self.guard.read()
         own = {"stream": self.stream.state_dict(taken=consumed_in_epoch), "samples": self.samples}
         ranks = gather_objects(own, self.layout)
-        records = self.skips.merged()
+        records = {**self.skips.merged(), **self.guard.merged()}
         if self.layout.is_main:
             self.run.save_checkpoint({
                 "model": self.model.state_dict(), "optimizer": self.optimizer.state_dict(),
                 "scheduler": self.scheduler.state_dict(), "grad_scaler": self.precision.state_dict(),
                 "stream": own["stream"], "samples": self.samples, "ranks": ranks, **records,
-                **self.checkpoint_extra}, self.steps_done)
+                "shard_sets": shard_set_records(self.stream), **self.checkpoint_extra}, self.steps_done)
 
     def finish(self) -> dict[str, Any]:
         """The run summary (also summary.json); the corrupt samples skipped are named there."""
+        self.guard.read()
         self.bar.close()
         if self.unlogged is not None:  # the run stopped on a step without a row (--stop-after-steps): its own values
             self.last = logged_scalars(self.unlogged)
         self.sink.close()
-        records = self.skips.merged()
+        records = {**self.skips.merged(), **self.guard.merged()}
         summary = {"steps": self.steps_done, "total_steps": self.total_steps, "epochs_started": self.epoch + 1,
                    "scenarios": self.samples, **records, "final": self.last,
                    "finished": self.steps_done >= self.total_steps,
                    "wall_s_this_invocation": round(time.perf_counter() - self.started, 2),
                    "world_size": self.layout.world_size}
         if self.layout.is_main:
+            if records["skipped_steps"]:
+                self.warn(f"--on-nonfinite skip skipped {sum(records['skipped_steps'].values())} step(s) in this run, "
+                          f"named in {self.run.path / 'summary.json'}")
             if records["skipped_corrupt"]:
                 self.warn(f"--skip-corrupt skipped {records['skipped_corrupt']} corrupt sample(s) in this run, named "
                           f"in {self.run.path / 'summary.json'}")

@@ -27,7 +27,7 @@ from smartpretrain.train.runtime.objective import Objective
 from smartpretrain.train.runtime.precision import autocast_off
 from smartpretrain.train.runtime.run_folder import RunFolder
 from smartpretrain.train.tasks.configs import FinetuneConfig
-from smartpretrain.train.tasks.encoder_file import load_encoder
+from smartpretrain.train.tasks.encoder_file import load_encoder, read_encoder
 from smartpretrain.train.tasks.horizons import resolve_horizons
 from torch import nn
 
@@ -71,10 +71,25 @@ class FinetuneObjective(Objective):
 
 
 
+def check_init_model(config: FinetuneConfig) -> None:
+    """An encoder file fits only the model it was exported from: another --model is refused, naming both (the CLI
+    takes the encoder's model when --model is not given)."""
+    from smartpretrain.train.runtime.options import OptionError
+
+    encoder = read_encoder(config.init)
+    if str(encoder["model"]) != config.model:
+        raise OptionError(f"--init {config.init} holds a {encoder['model']} encoder and --model is {config.model}: "
+                          f"give --model {encoder['model']} (or leave --model out to take the encoder's)")
+
+
 def finetune(config: FinetuneConfig, *, resume: str | Path | None = None, stop_after_steps: int | None = None,
              progress: bool = True, tensorboard: bool | None = None) -> dict[str, Any]:
     """Run (or continue) fine-tuning; returns the run summary (with the encoder load report when --init)."""
     config = config.with_recipe()
+    if resume is not None:
+        config = config.resumed_in(resume)
+    elif config.init is not None:
+        check_init_model(config)
     layout = launch(config.device)
     try:
         torch.manual_seed(config.seed)
@@ -84,14 +99,17 @@ def finetune(config: FinetuneConfig, *, resume: str | Path | None = None, stop_a
         if config.init is not None and resume is None:
             report = load_encoder(backbone, config.init)
             if layout.is_main:
-                print(f"init from {config.init}: {len(report.loaded)} tensors loaded, {len(report.missing)} missing "
-                      f"(trained fresh), {len(report.unexpected)} unexpected")
+                print(f"init from {config.init} (a {config.model} encoder, H={backbone.history_steps}): "
+                      f"{len(report.loaded)} tensors loaded, {len(report.missing)} missing (trained fresh), "
+                      f"{len(report.unexpected)} unexpected")
         stream = ShardStream(config.shards, seed=config.seed, shuffle_buffer=config.shuffle_buffer,
                              skip_corrupt=config.skip_corrupt, batch_size=config.batch_size)
         stored = {**config.stored(), "history_steps": backbone.history_steps,
                   "future_steps": backbone.future_steps}
         if report is not None:
             stored["init_report"] = dataclasses.asdict(report)
+        if resume is not None:
+            config.check_resume(stored)
         summary = run_loop(FinetuneObjective(backbone), stream, config.settings(), RunFolder(config.out), layout,
                            config=stored, resume=resume, stop_after_steps=stop_after_steps, progress=progress,
                            tensorboard=tensorboard,
@@ -106,15 +124,28 @@ def finetune(config: FinetuneConfig, *, resume: str | Path | None = None, stop_a
 
 
 def backbone_from_run(run: str | Path) -> Backbone:
-    """The fine-tuned backbone of a run folder (its last checkpoint), in eval mode, on the CPU."""
-    from smartpretrain.train.runtime.run_folder import load_checkpoint
+    """The fine-tuned backbone of a run folder (its last checkpoint), in eval mode, on the CPU. A folder that is not
+    a fine-tuning run, or whose checkpoint holds another model than its config.json names, is a RunFolderError."""
+    from smartpretrain.train.runtime.run_folder import RunFolderError, load_checkpoint
 
-    stored = RunFolder(run).read_config()
+    folder = RunFolder(run)
+    stored = folder.read_config()
     if stored.get("command") != "finetune":
-        raise ValueError(f"{run} is a {stored.get('command')!r} run; evaluate a fine-tuning run "
-                         f"(`sp-train finetune`)")
+        raise RunFolderError(f"{run}: a {stored.get('command')!r} run; evaluate a fine-tuning run (`sp-train "
+                             f"finetune`, or a folder from `sp-train import-checkpoint`)")
+    state = load_checkpoint(run)
+    saved = state.get("model_name")
+    if saved is not None and saved != stored["model"]:
+        raise RunFolderError(f"{run}: its checkpoint (step {state['step']}) holds a {saved} model, its config.json "
+                             f"names {stored['model']}: the checkpoint comes from another run")
     backbone = build_backbone(stored["model"], stored["history_steps"], stored["future_steps"],
                               stored.get("model_options", {}))
-    backbone.load_state_dict(load_checkpoint(run)["model"])
+    try:
+        backbone.load_state_dict(state["model"])
+    except RuntimeError as exc:
+        first = str(exc).strip().splitlines()
+        reason = " ".join(line.strip() for line in first[:2])[:300]
+        raise RunFolderError(f"{run}: its checkpoint (step {state['step']}) does not fit the {stored['model']} model "
+                             f"its config.json names: {reason}") from exc
     backbone.eval()
     return backbone

@@ -52,12 +52,15 @@ def probe_observer(config: PretrainConfig, backbone: Backbone, layout: Launch) -
 
 def pretrain(config: PretrainConfig, *, resume: str | Path | None = None, stop_after_steps: int | None = None,
              progress: bool = True, tensorboard: bool | None = None) -> dict[str, Any]:
-    """Run (or continue, with `resume` = a run folder or checkpoint) pre-training; returns the run summary.
+    """Run (or continue, with `resume` = a run folder or checkpoint) pre-training; returns the run summary. A
+    resume writes into the folder of `resume` and refuses options other than the run's (but the resumable ones).
 
     `stop_after_steps`: leave after this many steps of this invocation, with a checkpoint, without changing the
     schedules (for time-boxed jobs; `--resume` continues where it stopped).
     """
     config = with_data_future(config.with_recipe().with_objective())
+    if resume is not None:
+        config = config.resumed_in(resume)
     layout = launch(config.device)
     try:
         torch.manual_seed(config.seed)
@@ -67,6 +70,8 @@ def pretrain(config: PretrainConfig, *, resume: str | Path | None = None, stop_a
                              shuffle_buffer=config.shuffle_buffer, skip_corrupt=config.skip_corrupt,
                              batch_size=config.batch_size)
         stored = {**config.stored(), "history_steps": backbone.history_steps}
+        if resume is not None:
+            config.check_resume(stored)
         summary = run_loop(config.plug_in(model), stream, config.settings(), RunFolder(config.out), layout,
                            config=stored, resume=resume, stop_after_steps=stop_after_steps, progress=progress,
                            tensorboard=tensorboard, observer=probe_observer(config, backbone, layout),

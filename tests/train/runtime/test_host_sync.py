@@ -102,7 +102,8 @@ def count_syncs(run: callable) -> tuple[Counter, int]:
     return counter.calls, counter.steps
 
 
-LOGGING = ("runtime/step.py:logged_scalars", "runtime/per_source.py:row")  # the reads of a metrics row
+# the reads of a metrics row: the losses, the per-source sums, the non-finite codes of the steps since the last row
+LOGGING = ("runtime/step.py:logged_scalars", "runtime/per_source.py:row", "runtime/nonfinite.py:read")
 
 
 def _own(calls: Counter) -> Counter:
@@ -126,6 +127,8 @@ def test_tiny_pretraining_steps_read_nothing_back_but_the_logged_scalars(run_sha
     assert logged == 4 * len(rows)  # loss, tcl, trl, num_agents per row: only on the logging steps
     per_source = sum(v for (site, _), v in calls.items() if site.endswith("per_source.py:row"))
     assert per_source == len(rows)  # every source's sums and counts in one read per row
+    nonfinite = sum(v for (site, _), v in calls.items() if site.endswith("nonfinite.py:read"))
+    assert nonfinite == len(rows)  # the steps' non-finite codes: one read per row (the steps only keep them)
 
 
 @pytest.mark.parametrize("command", ["pretrain", "finetune"])
