@@ -31,10 +31,11 @@ def clear_errors() -> Iterator[None]:
     from smartpretrain.train.runtime.objective_plugin import UnsupportedBackbone
     from smartpretrain.train.runtime.run_folder import RunFolderError
     from smartpretrain.train.runtime.trainer import TrainingError
+    from smartpretrain.train.tasks.evaluate import EvaluationError
 
     try:
         yield
-    except (*DATA_ERRORS, RunFolderError, TrainingError, NonFiniteStop, UnsupportedBackbone,
+    except (*DATA_ERRORS, RunFolderError, TrainingError, NonFiniteStop, EvaluationError, UnsupportedBackbone,
             OptionError, PluginError, OSError) as exc:
         rank = os.environ.get("RANK")
         where = f"rank {rank}: " if rank is not None and int(os.environ.get("WORLD_SIZE", "1")) > 1 else ""

@@ -30,7 +30,8 @@ def _payload(source: Path, branch: str) -> dict:
 
 def probe_backbone(source: Path | None, *, model: str | None = None, model_options: dict | None = None,
                    history_steps: int | None = None, branch: str = "auto", seed: int = 0) -> tuple[Backbone, str]:
-    """(backbone with the encoder's weights, a one-line description of what they are)."""
+    """(backbone with the encoder's weights, a one-line description of what they are). With a `source`, `model` and
+    `model_options` may only repeat the source's own (anything else would be ignored: refused, naming both)."""
     if source is None:
         if model is None:
             raise ValueError("give a run, a checkpoint or an encoder file, or --model for a random-init baseline")
@@ -40,7 +41,16 @@ def probe_backbone(source: Path | None, *, model: str | None = None, model_optio
         torch.manual_seed(seed)
         return build(model, **options), f"{model}, random initialisation (seed {seed})"
     payload = _payload(Path(source), branch)
-    options = {**payload.get("model_options", {}), "history_steps": payload["history_steps"]}
+    if model is not None and model != payload["model"]:
+        raise ValueError(f"--model {model}, but {source} holds a {payload['model']} encoder: --model only names the "
+                         f"backbone of the random baseline (no RUN); leave it out, or give --model {payload['model']}")
+    stored_options = dict(payload.get("model_options", {}))
+    changed = {k: v for k, v in (model_options or {}).items() if stored_options.get(k, object()) != v}
+    if changed:
+        raise ValueError(f"--model-option {', '.join(f'{k}={v!r}' for k, v in changed.items())}: {source}'s encoder "
+                         f"was trained with {stored_options or 'the preset options'}; other options only describe "
+                         f"the random baseline (no RUN)")
+    options = {**stored_options, "history_steps": payload["history_steps"]}
     backbone = build(payload["model"], **options)
     missing, unexpected = backbone.load_encoder_state_dict(payload["state_dict"])
     encoded = set(backbone.encoder_state_dict())

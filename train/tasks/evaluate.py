@@ -1,8 +1,11 @@
 """Evaluation and prediction with a fine-tuned backbone: metrics per shard set, predictions as parquet and PNGs.
 
-Scored agents: a named set (scoring.py) with at least one valid future step — by default exactly each
-leaderboard's (AV1 AGENT, AV2 focal track, WOMD tracks_to_predict); `multi-agent` adds AV2's scored tracks. Every
-result names the set it scored. Predictions and labels are compared in each agent's
+Scored agents: a named set (scoring.py) with at least one valid future step within the horizon — by default
+exactly each leaderboard's (AV1 AGENT, AV2 focal track, WOMD tracks_to_predict, Lyft's and INTERACTION's scored
+agents); `multi-agent` adds AV2's scored tracks. The horizon is each dataset's benchmark horizon (scoring.py: AV1
+3 s, AV2 6 s, WOMD 8 s, Lyft 5 s, INTERACTION 3 s), never the model's: a model that predicts less is refused,
+one that predicts more is scored on the benchmark's steps. Every result names the set, who it scored, the
+dataset, the horizon and the number of agents. Predictions and labels are compared in each agent's
 frame (metrics are distances, so the frame does not change them); predictions written to parquet are mapped back
 to the dataset's own map frame (origin added back).
 """
@@ -10,6 +13,7 @@ to the dataset's own map frame (origin added back).
 from __future__ import annotations
 
 from collections.abc import Iterator, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -24,7 +28,7 @@ from smartpretrain.train.data.stream import ShardStream
 from smartpretrain.train.frames import to_scene_frame
 from smartpretrain.train.tasks.finetune import backbone_from_run
 from smartpretrain.train.tasks.metrics import ForecastMetrics
-from smartpretrain.train.tasks.scoring import DEFAULT_SCORED_SET, scored_rows
+from smartpretrain.train.tasks.scoring import DEFAULT_SCORED_SET, benchmark_horizon_steps, scored_rows, scored_rule
 
 
 def _batches(shards: list[str], batch_size: int) -> Iterator[list[Scenario]]:
@@ -44,42 +48,105 @@ def _predict(backbone: Backbone, scenarios: Sequence[Scenario], device: torch.de
     return batch, backbone(batch)
 
 
+class EvaluationError(ValueError):
+    """A set that cannot be scored as asked (no scored agent, a model that predicts less than the benchmark's
+    horizon); the message names the set and why (the CLI prints it as one line)."""
+
+
+@dataclass
+class _DatasetScore:
+    """The running metrics of one dataset of a shard set, and what the result says it scored."""
+
+    horizon_steps: int
+    horizon_s: float
+    metrics: ForecastMetrics = field(default_factory=ForecastMetrics)
+    rules: set[str] = field(default_factory=set)
+    scenarios: int = 0
+
+
+def _horizon_of(scenario: Scenario, backbone: Backbone, source: str) -> tuple[int, float]:
+    """(steps, seconds) of the benchmark horizon of `scenario`'s dataset; a model that predicts less is refused."""
+    steps = benchmark_horizon_steps(scenario)
+    seconds = round(steps * float(scenario.dt), 6)
+    if steps < 1:
+        raise EvaluationError(f"{source}: {scenario.dataset} scenarios here have no step after the current one "
+                              f"(a test split?): nothing to score")
+    if backbone.future_steps < steps:
+        model_s = round(backbone.future_steps * float(scenario.dt), 6)
+        raise EvaluationError(
+            f"{source}: the {scenario.dataset} benchmark scores {seconds:g} s ({steps} steps) after the current "
+            f"step, this model predicts {model_s:g} s ({backbone.future_steps} steps): it cannot be scored on that "
+            f"benchmark (fine-tune it with --future-steps {steps} or more)")
+    return steps, seconds
+
+
+def _score_batch(scores: dict[str, _DatasetScore], backbone: Backbone, scenarios: Sequence[Scenario],
+                 device: torch.device, source: str, scored: str) -> None:
+    """Add one batch's scored agents to their datasets' metrics, each at its benchmark's horizon."""
+    for scenario in scenarios:
+        if scenario.dataset not in scores:
+            scores[scenario.dataset] = _DatasetScore(*_horizon_of(scenario, backbone, source))
+        score = scores[scenario.dataset]
+        score.scenarios += 1
+        score.rules.add(scored_rule(scenario, scored))
+    batch, prediction = _predict(backbone, scenarios, device)
+    truth, valid = backbone.targets(batch)
+    index = backbone.agent_index(batch)
+    in_set = torch.from_numpy(scored_rows(index, scenarios, scored)).to(valid.device)
+    row_dataset = np.array([scenarios[b].dataset for b in index.scene.tolist()], dtype=object)
+    for dataset, score in scores.items():
+        h = score.horizon_steps
+        of_dataset = torch.from_numpy(row_dataset == dataset).to(valid.device)
+        keep = in_set & of_dataset & valid[:, :h].any(dim=1)
+        if bool(keep.any()):
+            score.metrics.update(prediction.trajectories[keep][:, :, :h], prediction.probabilities[keep],
+                                 truth[keep][:, :h], valid[keep][:, :h])
+
+
 def evaluate(run: Path | str, shards: list[str], *, batch_size: int = 32, device: str = "cpu",
-             progress: bool = True, scored: str = DEFAULT_SCORED_SET) -> dict[str, dict[str, float | str]]:
-    """minADE/minFDE/MR/brier-minFDE @6 and @1 for each shard set (keyed by how it was given), on the agents of
-    the `scored` set (scoring.py); each result says which set that was under "scored"."""
+             progress: bool = True, scored: str = DEFAULT_SCORED_SET) -> dict[str, dict[str, Any]]:
+    """minADE/minFDE/MR/brier-minFDE @6 and @1 for each shard set (keyed by how it was given; a set holding
+    several datasets gives one result per dataset, keyed `SET [dataset]`), on the agents of the `scored` set
+    (scoring.py) at each dataset's benchmark horizon. Each result names what it scored: `scored` (the set),
+    `scored_agents` (who that is there), `dataset`, `horizon_s` / `horizon_steps`, `agents`, `scenarios`."""
     chosen = torch.device(device)
     backbone = backbone_from_run(run)
     backbone.to(chosen)
-    results: dict[str, dict[str, float]] = {}
+    results: dict[str, dict[str, Any]] = {}
     for source in shards:
-        metrics = ForecastMetrics()
+        scores: dict[str, _DatasetScore] = {}
         total = len(ShardStream([source]))
         with progress_bar(total=total, desc=f"eval {source}", unit="scen", disable=not progress) as bar:
             for scenarios in _batches([source], batch_size):
-                batch, prediction = _predict(backbone, scenarios, chosen)
-                truth, valid = backbone.targets(batch)
-                in_set = torch.from_numpy(scored_rows(backbone.agent_index(batch), scenarios, scored))
-                keep = in_set.to(valid.device) & valid.any(dim=1)
-                metrics.update(prediction.trajectories[keep], prediction.probabilities[keep], truth[keep],
-                               valid[keep])
+                _score_batch(scores, backbone, scenarios, chosen, source, scored)
                 bar.update(len(scenarios))
-        results[source] = {**metrics.compute(), "scored": scored}
+        if not scores:
+            raise EvaluationError(f"{source}: no scenario to score (the set is empty)")
+        for dataset, score in scores.items():
+            key = source if len(scores) == 1 else f"{source} [{dataset}]"
+            if score.metrics.count == 0:
+                raise EvaluationError(f"{key}: no agent of the {scored} set has a valid future step within the "
+                                      f"{score.horizon_s:g} s horizon in its {score.scenarios} {dataset} scenarios")
+            results[key] = {**score.metrics.compute(), "scored": scored,
+                            "scored_agents": "; ".join(sorted(score.rules)), "dataset": dataset,
+                            "horizon_s": score.horizon_s, "horizon_steps": score.horizon_steps,
+                            "scenarios": score.scenarios}
     return results
 
 
-def format_table(results: dict[str, dict[str, dict[str, float]]]) -> str:
-    """A Markdown table of {run: {shard set: metrics}}: one row per run, shard set and K."""
-    lines = ["| run | shards | scored | K | minADE | minFDE | MR | brier-minFDE | agents |",
-             "|---|---|---|---|---|---|---|---|---|"]
+def format_table(results: dict[str, dict[str, dict[str, Any]]]) -> str:
+    """A Markdown table of {run: {shard set: metrics}}: one row per run, shard set and K, naming what was scored."""
+    lines = ["| run | shards | dataset | scored | horizon | K | minADE | minFDE | MR | brier-minFDE | agents |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for run, per_set in results.items():
         for source, values in per_set.items():
             for k in (6, 1):
                 if f"minADE@{k}" not in values:
                     continue
                 scored = values.get("scored", DEFAULT_SCORED_SET)
-                lines.append(f"| {run} | {source} | {scored} | {k} | {values[f'minADE@{k}']:.3f} | "
-                             f"{values[f'minFDE@{k}']:.3f} | "
+                horizon = f"{values['horizon_s']:g} s" if "horizon_s" in values else "?"
+                lines.append(f"| {run} | {source} | {values.get('dataset', '?')} | {scored} | {horizon} | {k} | "
+                             f"{values[f'minADE@{k}']:.3f} | {values[f'minFDE@{k}']:.3f} | "
                              f"{values[f'MR@{k}']:.3f} | {values[f'brier-minFDE@{k}']:.3f} | {values['agents']} |")
     return "\n".join(lines)
 

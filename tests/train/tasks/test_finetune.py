@@ -75,9 +75,12 @@ def test_eval_matches_av2_metrics_and_predict_writes_parquet(shard_sets: dict[st
     result = CliRunner().invoke(app, ["eval", str(run), "--shards", shard_sets["val"], "--out", str(out),
                                       "--no-progress", "--batch-size", "3"])
     assert result.exit_code == 0, result.output
-    assert "| minADE |" in result.output and f"| {run} | {shard_sets['val']} | benchmark | 6 |" in result.output
+    assert "| minADE |" in result.output
+    assert f"| {run} | {shard_sets['val']} | argoverse2 | benchmark | 6 s | 6 |" in result.output
     ours = json.loads(out.read_text())[str(run)][shard_sets["val"]]
-    assert ours["scored"] == "benchmark"
+    assert (ours["scored"], ours["dataset"], ours["horizon_s"], ours["horizon_steps"]) == \
+        ("benchmark", "argoverse2", 6.0, 60)
+    assert ours["scored_agents"] == "the focal track" and ours["scenarios"] == 4
     if importlib.util.find_spec("tensorboard") is not None:  # the eval metrics beside the run's training curves
         from smartpretrain.train.runtime.metrics_sink import eval_tag
         from tensorboard.backend.event_processing.event_accumulator import EventAccumulator

@@ -172,10 +172,14 @@ def test_an_imported_hivt_runs_through_eval_predict_and_finetune(run_shards: Pat
     own = backbone_from_run(run).state_dict()
     assert sorted(own) == sorted(expected) and all(torch.equal(own[k], v) for k, v in expected.items())
     shards = str(run_shards)
-    result = runner.invoke(app, ["eval", str(run), "--shards", shards, "--out", str(tmp_path / "eval.json")])
-    assert result.exit_code == 0, result.output
-    metrics = json.loads((tmp_path / "eval.json").read_text())[str(run)][shards]
-    assert metrics["agents"] > 0 and metrics["minADE@6"] > 0
+    # the official HiVT predicts AV1's 3 s; AV2's benchmark scores 6 s: refused, naming both (it used to be scored
+    # on its first 3 s and called "benchmark")
+    result = runner.invoke(app, ["eval", str(run), "--shards", shards, "--out", str(tmp_path / "eval.json"),
+                                 "--no-progress"])
+    assert result.exit_code == 1 and "Traceback" not in result.output, result.output
+    (line,) = result.stderr.strip().splitlines()
+    assert "the argoverse2 benchmark scores 6 s (60 steps)" in line and "this model predicts 3 s (30 steps)" in line
+    assert not (tmp_path / "eval.json").exists()
     result = runner.invoke(app, ["predict", str(run), "--shards", shards, "--out", str(tmp_path / "p.parquet"),
                                  "--png-limit", "0"])
     assert result.exit_code == 0, result.output
