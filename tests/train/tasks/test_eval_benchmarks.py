@@ -165,8 +165,8 @@ def test_an_av2_model_on_womd_is_refused_and_a_womd_model_is_scored_at_each_benc
 
 def test_a_whole_lyft_scene_is_scored_at_the_challenges_5_s_not_at_its_own_length(
         sets: dict[str, Path], runs: dict[str, Path], sp_convert, tmp_path: Path) -> None:
-    """`--cut scene` keeps all 248 frames (138 steps after the current one): the challenge still scores 5 s, the
-    same agents and the same metrics as its own 100 + 50 frame cut (a horizon read from the data would ask 13.8 s
+    """`--cut scene` keeps all 248 frames (148 steps after the current one): the challenge still scores 5 s, the
+    same agents and the same metrics as its own 100 + 50 frame cut (a horizon read from the data would ask 14.8 s
     of a 5 s model and refuse it)."""
     raw = sets["lyft"].parents[2] / "lyft"
     result = sp_convert("lyft", raw, "--map", raw / "semantic_map" / "semantic_map.pb", "--cut", "scene",
