@@ -4,9 +4,10 @@ Every result table needs a floor that tells "learned something" from "learned no
 from its last observed position with the velocity between its last two observed history steps (at rest when it
 was observed once). It is scored like a model (train/tasks/evaluate.py): the same scored set (scoring.py), agents
 observed at least once in the `history_steps` steps ending at the current step (the backbones' keep rule), the
-`future_steps` steps after it (default: the data's own) with at least one valid step, and the same metrics
-(metrics.py); the K modes are K copies of the one trajectory with equal probabilities, so minADE/minFDE/MR are
-the same for K = 6 and K = 1. Distances do not depend on the frame, so it works in the scene frame.
+steps of its dataset's benchmark horizon after it (scoring.py; `future_steps` overrides it) with at least one valid
+step, and the same metrics (metrics.py); each result names its set, dataset and horizon as `evaluate`'s do; the
+K modes are K copies of the one trajectory with equal probabilities, so minADE/minFDE/MR are the same for K = 6
+and K = 1. Distances do not depend on the frame, so it works in the scene frame.
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ from smartpretrain.train.data.downstream import future_steps_of
 from smartpretrain.train.data.stream import ShardStream
 from smartpretrain.train.runtime.run_folder import RunFolder
 from smartpretrain.train.tasks.metrics import ForecastMetrics
-from smartpretrain.train.tasks.scoring import DEFAULT_SCORED_SET, scored_agents
+from smartpretrain.train.tasks.scoring import DEFAULT_SCORED_SET, benchmark_horizon_steps, scored_agents, scored_rule
 
 CONSTANT_VELOCITY = "constant velocity"  # the row name in evaluation results and tables
 NUM_MODES = 6
@@ -66,7 +67,7 @@ def scenario_targets(scenario: Scenario, rows: np.ndarray, future_steps: int) ->
 def update_with_scenario(metrics: ForecastMetrics, scenario: Scenario, scored: str, history_steps: int | None,
                          future_steps: int | None) -> None:
     """Add one scenario's scored agents (those a model would score: module doc) to `metrics`."""
-    horizon = future_steps_of(scenario) if future_steps is None else future_steps
+    horizon = benchmark_horizon_steps(scenario) if future_steps is None else future_steps
     if horizon < 1:
         return
     observed = (scenario.valid & history_window(scenario, history_steps)).any(axis=1)
@@ -87,29 +88,40 @@ def update_with_scenario(metrics: ForecastMetrics, scenario: Scenario, scored: s
 def evaluate_constant_velocity(shards: list[str], *, scored: str = DEFAULT_SCORED_SET,
                                history_steps: int | None = None, future_steps: int | None = None,
                                progress: bool = False) -> dict[str, dict[str, float | str]]:
-    """{shard set: metrics} as `evaluate` returns them for a run (K = 6 and K = 1, "scored" and "agents")."""
+    """{shard set: metrics} as `evaluate` returns them for a run (K = 6 and K = 1, what was scored, the dataset and
+    its horizon; a set holding several datasets gives one result per dataset, keyed `SET [dataset]`)."""
     results: dict[str, dict[str, float | str]] = {}
     for source in shards:
-        metrics = ForecastMetrics()
+        per_dataset: dict[str, tuple[ForecastMetrics, int, float, set[str], list[int]]] = {}
         stream = ShardStream([source], shuffle_buffer=1)
         with progress_bar(total=len(stream), desc=f"constant velocity {source}", unit="scen",
                           disable=not progress) as bar:
             for scenario in stream:
-                update_with_scenario(metrics, scenario, scored, history_steps, future_steps)
+                if scenario.dataset not in per_dataset:
+                    steps = benchmark_horizon_steps(scenario) if future_steps is None else future_steps
+                    per_dataset[scenario.dataset] = (ForecastMetrics(), steps, round(steps * float(scenario.dt), 6),
+                                                     set(), [0])
+                metrics, steps, _, rules, count = per_dataset[scenario.dataset]
+                update_with_scenario(metrics, scenario, scored, history_steps, steps)
+                rules.add(scored_rule(scenario, scored))
+                count[0] += 1
                 bar.update(1)
-        results[source] = {**metrics.compute(), "scored": scored}
+        for dataset, (metrics, steps, seconds, rules, count) in per_dataset.items():
+            key = source if len(per_dataset) == 1 else f"{source} [{dataset}]"
+            results[key] = {**metrics.compute(), "scored": scored, "scored_agents": "; ".join(sorted(rules)),
+                            "dataset": dataset, "horizon_s": seconds, "horizon_steps": steps,
+                            "scenarios": count[0]}
     return results
 
 
 def evaluate_like_run(run: str | Path | None, shards: list[str], *, scored: str = DEFAULT_SCORED_SET,
                       progress: bool = False) -> dict[str, dict[str, float | str]]:
-    """The baseline with the history and future lengths of fine-tuning run `run` (None: the data's own)."""
-    history = future = None
+    """The baseline with the history length of fine-tuning run `run` (None: every step up to the current one), at
+    each dataset's benchmark horizon, as `evaluate` scores the run."""
+    history = None
     if run is not None:
-        stored = RunFolder(run).read_config()
-        history, future = stored.get("history_steps"), stored.get("future_steps")
-    return evaluate_constant_velocity(shards, scored=scored, history_steps=history, future_steps=future,
-                                      progress=progress)
+        history = RunFolder(run).read_config().get("history_steps")
+    return evaluate_constant_velocity(shards, scored=scored, history_steps=history, progress=progress)
 
 
 def current_speed(scenario: Scenario, rows: np.ndarray) -> np.ndarray:

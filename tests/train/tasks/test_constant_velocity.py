@@ -120,7 +120,7 @@ def test_cli_without_runs(tmp_path: Path) -> None:
     result = CliRunner().invoke(app, ["eval", "--constant-velocity", "--shards", shards, "--out", str(out),
                                       "--no-progress"])
     assert result.exit_code == 0, result.output
-    assert f"| {CONSTANT_VELOCITY} | {shards} | benchmark | 6 |" in result.output
+    assert f"| {CONSTANT_VELOCITY} | {shards} | synthetic | benchmark | 0.5 s | 6 |" in result.output
     values = json.loads(out.read_text())[CONSTANT_VELOCITY][shards]
     assert values["agents"] == 8 and values["minFDE@6"] == pytest.approx((5 + 4 * np.sqrt(2)) / 4)
     refused = CliRunner().invoke(app, ["eval", "--shards", shards, "--no-progress"])
@@ -143,7 +143,7 @@ def av2_sets(tmp_path_factory: pytest.TempPathFactory) -> dict[str, str]:
 def tiny_run(av2_sets: dict[str, str], tmp_path_factory: pytest.TempPathFactory) -> Path:
     run = tmp_path_factory.mktemp("cv-run") / "run"
     finetune(FinetuneConfig(shards=[av2_sets["train"]], out=str(run), model="tiny10", max_steps=1, batch_size=4,
-                            workers=0, device="cpu", future_steps=30), progress=False)
+                            workers=0, device="cpu"), progress=False)
     return run
 
 
@@ -172,11 +172,12 @@ def test_row_next_to_a_run_scores_the_same_agents(av2_sets: dict[str, str], tiny
     table = json.loads(out.read_text())
     model, cv = table[str(run)][av2_sets["val"]], table[CONSTANT_VELOCITY][av2_sets["val"]]
     assert cv["agents"] == model["agents"] > 4  # focal + scored tracks, as the model was scored on
-    # the run's history (10 steps) and future (30 of the data's 60) decide the baseline's agents and horizon
-    assert cv == evaluate_constant_velocity([av2_sets["val"]], scored="multi-agent", history_steps=10,
-                                            future_steps=30)[av2_sets["val"]]
-    assert cv["minFDE@6"] < evaluate_constant_velocity([av2_sets["val"]], scored="multi-agent")[av2_sets["val"]][
-        "minFDE@6"]  # 3 s ahead is closer than 6 s
+    # the run's history (10 steps) decides the baseline's agents; the horizon is the benchmark's, as the model's
+    assert cv == evaluate_constant_velocity([av2_sets["val"]], scored="multi-agent", history_steps=10)[
+        av2_sets["val"]]
+    assert cv["horizon_steps"] == model["horizon_steps"] == 60 and cv["dataset"] == model["dataset"] == "argoverse2"
+    assert evaluate_constant_velocity([av2_sets["val"]], scored="multi-agent", history_steps=10, future_steps=30)[
+        av2_sets["val"]]["minFDE@6"] < cv["minFDE@6"]  # 3 s ahead is closer than 6 s
     change = model["minFDE@6"] / cv["minFDE@6"] - 1
     line = f"{run} on {av2_sets['val']}: minFDE@6 {model['minFDE@6']:.3f} m, {abs(change) * 100:.0f}% " \
            f"{'below' if change < 0 else 'above'} constant velocity ({cv['minFDE@6']:.3f} m)"
