@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import mmap
 from abc import ABC, abstractmethod
+from typing import Protocol
 
 from smartpretrain.schema.catalog import INDEX_NAME
 from smartpretrain.schema.manifest import ManifestError, check_manifest
@@ -24,6 +25,16 @@ class RemoteFileNotFound(RemoteError, FileNotFoundError):
     """The server or store says there is no such file (HTTP 4xx, a missing object): retrying cannot help."""
 
 
+class Sink(Protocol):
+    """Where `Storage.read_into` puts a file's bytes as they arrive: `write` each piece in order (a piece may be a
+    view of a buffer reused for the next one: use it during the call); `restart` before each try, which sends the
+    file again from its first byte (what an earlier try wrote is to be dropped)."""
+
+    def write(self, piece: bytes | memoryview) -> object: ...
+
+    def restart(self) -> None: ...
+
+
 class Storage(ABC):
     """Reads the files of shard sets at locations of one kind (local paths, or URLs of some schemes)."""
 
@@ -35,6 +46,12 @@ class Storage(ABC):
     @abstractmethod
     def read_range(self, location: str, offset: int, size: int) -> bytes:
         """`size` bytes of a file from `offset` (an HTTP Range request where the file is remote)."""
+
+    def read_into(self, location: str, sink: Sink) -> None:
+        """The whole file into `sink`, piece by piece where the backend streams (HTTP), so a reader can check and
+        store it as it arrives instead of holding it whole first; the same retries as `read`."""
+        sink.restart()
+        sink.write(self.read(location))
 
     @abstractmethod
     def find_manifests(self, spec: str) -> list[str]:

@@ -7,15 +7,18 @@ any backend's reads without changing them: a shard or record read is answered fr
 missing. What it guarantees:
 
 - Verified: a file enters the cache only when its size and sha256 match the manifest's (records: the manifest's
-  `index_sha256`); the reader still checks what it decodes, as for a local file.
-- Atomic: written under a temp name, fsynced, renamed; a crash leaves a temp file that the next eviction removes,
-  never an entry that looks complete.
+  `index_sha256`), hashed piece by piece as it is downloaded and written (one pass; nothing held whole). The
+  reader still checks what it decodes, as for a local file, except in the process that just wrote the entry and
+  while the entry keeps the identity it had then (`verified_identity`: it was checked whole on the way in).
+- Atomic: written under a temp name, fsynced once, renamed, the folder fsynced once; a crash leaves a temp file
+  that the next eviction removes, never an entry that looks complete.
 - Shared: each entry has a lock file (`flock`). A fetch holds it exclusively, so ranks and DataLoader workers of one
   machine that want the same shard fetch it once: the others wait and then read the copy (a fetcher takes the lock
   without waiting and retries: waiting for it would also wait for every reader's lease). A reader holds it shared
   for as long as it uses the file (a memory map lives as long as the map), so eviction never removes a file in use.
-- Bounded: after each insertion, least-recently-used entries (a hit refreshes the file's mtime) are removed until
-  the cache is within `limit` bytes; files in use are skipped, so the cache exceeds the limit by at most them.
+- Bounded: after each insertion, least-recently-used entries (a hit refreshes the mtime of the entry's lock file,
+  never the entry's own) are removed until the cache is within `limit` bytes; files in use are skipped, so the
+  cache exceeds the limit by at most them.
 
 Where `fcntl` is missing (not POSIX) the cache works without locks: the rename still keeps every entry whole.
 """
@@ -33,9 +36,9 @@ import uuid
 import weakref
 from collections.abc import Callable
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, BinaryIO
 
-from smartpretrain.schema.storage.base import RemoteError, Storage
+from smartpretrain.schema.storage.base import RemoteError, Sink, Storage
 
 if TYPE_CHECKING:
     from smartpretrain.schema.shardset import ShardSet
@@ -116,13 +119,15 @@ class ShardCache:
             raise CacheError(f"cache folder {self.folder}: {exc.strerror or exc}") from exc
         if not os.access(self.folder / "objects", os.W_OK):
             raise CacheError(f"cache folder {self.folder}: not writable")
+        self._inserted: dict[str, tuple[int, ...]] = {}  # entries this process wrote: verified_identity
 
     def path(self, sha256: str) -> Path:
         return self.folder / "objects" / sha256[:2] / sha256
 
-    def get(self, location: str, sha256: str, size: int | None, fetch: Callable[[], bytes]) -> Lease:
-        """The cached copy of the file at `location` (its manifest sha256 and size), fetched with `fetch()` and
-        checked first when it is not cached yet; one fetch per machine however many processes ask at once."""
+    def get(self, location: str, sha256: str, size: int | None, fetch: Callable[[Sink], None]) -> Lease:
+        """The cached copy of the file at `location` (its manifest sha256 and size), fetched with `fetch(sink)` (the
+        file's bytes written into `sink`: Storage.read_into) and checked as it arrives when it is not cached yet;
+        one fetch per machine however many processes ask at once."""
         if not _SHA256.match(sha256):
             raise CacheError(f"{location}: {sha256!r} is not a sha256; it cannot be cached")
         path = self.path(sha256)
@@ -132,8 +137,10 @@ class ShardCache:
                 _flock(lock, "shared")  # waits only while another process fetches this entry
                 data_fd = _open_if_whole(path, size)
                 if data_fd is not None:
+                    # A hit: the most recently used entry. Its lock file carries the time, not the entry, whose
+                    # identity (mtime, ctime) must not change: readers' member checks are recorded by it.
                     with contextlib.suppress(OSError):
-                        os.utime(path)  # a hit: the most recently used entry
+                        os.utime(self._lock_path(sha256))
                     return Lease(path, data_fd, lock)
                 # Missing: fetch it under an exclusive lock, taken without waiting (a blocking request would wait
                 # for every reader's lease, and a reader may be waiting for this process: a deadlock between the
@@ -153,21 +160,35 @@ class ShardCache:
                 os.close(lock)
             raise
 
-    def _insert(self, location: str, path: Path, sha256: str, size: int | None, fetch: Callable[[], bytes]) -> None:
-        data = fetch()
-        if size is not None and len(data) != size:
-            raise CacheError(f"{location}: {len(data)} bytes, manifest says {size} (not cached)")
-        digest = hashlib.sha256(data).hexdigest()
-        if digest != sha256:
-            raise CacheError(f"{location}: sha256 {digest} does not match the manifest's {sha256} (not cached)")
+    def verified_identity(self, sha256: str) -> tuple[int, ...] | None:
+        """(device, inode, size, mtime ns, ctime ns) of entry `sha256` as this process wrote it, its bytes checked
+        whole on the way in; None when this process did not write it. While the entry keeps that identity its
+        bytes are the checked ones (train/data/verified.py: its members need no check of their own)."""
+        return self._inserted.get(sha256)
+
+    def _insert(self, location: str, path: Path, sha256: str, size: int | None, fetch: Callable[[Sink], None]
+                ) -> None:
+        """Fetch into a temp file, hashing each piece as it is written (one pass, nothing held whole); check size
+        and sha256; fsync the file once, rename it into place, fsync the folder once."""
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}")
         try:
             with open(tmp, "wb") as f:
-                f.write(data)
+                sink = _CheckedFile(f)
+                fetch(sink)
+                if size is not None and sink.size != size:
+                    raise CacheError(f"{location}: {sink.size} bytes, manifest says {size} (not cached)")
+                digest = sink.hexdigest()
+                if digest != sha256:
+                    raise CacheError(f"{location}: sha256 {digest} does not match the manifest's {sha256} "
+                                     "(not cached)")
                 f.flush()
                 os.fsync(f.fileno())
             os.replace(tmp, path)
+            _fsync_folder(path.parent)
+            self._inserted[sha256] = _identity(os.stat(path))
+        except RemoteError:
+            raise
         except OSError as exc:
             raise CacheError(f"{location}: cannot write the cache copy {path}: {exc.strerror or exc}") from exc
         finally:
@@ -175,14 +196,18 @@ class ShardCache:
                 tmp.unlink()
 
     def entries(self) -> list[tuple[float, int, Path]]:
-        """(last use, bytes, path) of every cached file."""
+        """(last use, bytes, path) of every cached file; the last use is its lock file's mtime (set at each hit)."""
         found = []
         for path in (self.folder / "objects").glob("*/*"):
             if path.name.startswith("."):
                 continue
             with contextlib.suppress(FileNotFoundError):
                 stat = path.stat()
-                found.append((stat.st_mtime, stat.st_size, path))
+                try:
+                    used = max(stat.st_mtime, self._lock_path(path.name).stat().st_mtime)
+                except FileNotFoundError:
+                    used = stat.st_mtime
+                found.append((used, stat.st_size, path))
         return found
 
     def size(self) -> int:
@@ -223,10 +248,53 @@ class ShardCache:
             if lock is not None:
                 os.close(lock)
 
+    def _lock_path(self, sha256: str) -> Path:
+        return self.folder / "locks" / f"{sha256}.lock"
+
     def _lock(self, sha256: str) -> int | None:
         if fcntl is None:
             return None
-        return os.open(self.folder / "locks" / f"{sha256}.lock", os.O_RDWR | os.O_CREAT, 0o644)
+        return os.open(self._lock_path(sha256), os.O_RDWR | os.O_CREAT, 0o644)
+
+
+class _CheckedFile:
+    """A Sink (storage/base.py) that writes to an open file and hashes what it writes, in the same pass."""
+
+    def __init__(self, file: BinaryIO) -> None:
+        self.file = file
+        self.restart()
+
+    def restart(self) -> None:
+        self.file.seek(0)
+        self.file.truncate()
+        self.hasher = hashlib.sha256()
+        self.size = 0
+
+    def write(self, piece: bytes | memoryview) -> None:
+        self.hasher.update(piece)  # hashlib releases the GIL for pieces over 2 KB, the write does too
+        self.file.write(piece)
+        self.size += len(piece)
+
+    def hexdigest(self) -> str:
+        return self.hasher.hexdigest()
+
+
+def _identity(stat: os.stat_result) -> tuple[int, ...]:
+    return stat.st_dev, stat.st_ino, stat.st_size, stat.st_mtime_ns, stat.st_ctime_ns
+
+
+def _fsync_folder(folder: Path) -> None:
+    """Make a rename in `folder` durable, where the platform lets a folder be opened and synced."""
+    try:
+        fd = os.open(folder, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
 
 
 def _flock(fd: int | None, mode: str) -> None:
@@ -267,7 +335,7 @@ class CachedStorage(Storage):
         known = self.files.get(location)
         if known is None:
             return None
-        return self.cache.get(location, known[0], known[1], lambda: bytes(self.inner.read(location)))
+        return self.cache.get(location, known[0], known[1], lambda sink: self.inner.read_into(location, sink))
 
     def read(self, location: str, *, mapped: bool = False) -> bytes | mmap.mmap:
         lease = self._lease(location)

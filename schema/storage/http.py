@@ -12,10 +12,12 @@ import http.client
 import re
 import urllib.error
 import urllib.request
+from collections.abc import Callable
+from typing import TypeVar
 
 from smartpretrain.schema.catalog import INDEX_NAME
 from smartpretrain.schema.manifest import MANIFEST_NAME
-from smartpretrain.schema.storage.base import RemoteError, RemoteFileNotFound, Storage
+from smartpretrain.schema.storage.base import RemoteError, RemoteFileNotFound, Sink, Storage
 from smartpretrain.schema.storage.retry import (
     DEFAULT_READ_TIMEOUT_S,
     FIRST_BACKOFF_S,
@@ -32,6 +34,8 @@ GONE = (404, 410)  # statuses that say the file is not there
 NO_INDEX = (*GONE, 401, 403)
 TRANSIENT = (OSError, http.client.HTTPException)  # what the network does; RemoteError (also an OSError) is not
 _CONTENT_RANGE = re.compile(r"^bytes (\d+)-(\d+)/")
+STREAM_PIECE = 1 << 20  # bytes read (and hashed, and written) at a time by read_into
+T = TypeVar("T")
 
 
 class HttpStorage(Storage):
@@ -76,25 +80,26 @@ class HttpStorage(Storage):
     def folder(self, location: str) -> str:
         return parent_url(location)
 
+    def read_into(self, location: str, sink: Sink) -> None:
+        """The body streamed into `sink` in STREAM_PIECE pieces (one buffer, reused): a 33 MB shard is checked and
+        written as it arrives, never held whole. A body cut short is retried like `read`'s, from its first byte."""
+
+        def consume(response: http.client.HTTPResponse, status: int, content_range: str) -> None:
+            buffer = memoryview(bytearray(STREAM_PIECE))
+            received = 0
+            while n := response.readinto(buffer):
+                sink.write(buffer[:n])
+                received += n
+            if response.length:  # bytes of the Content-Length still missing: http.client's readinto does not raise
+                raise http.client.IncompleteRead(_Received(received), response.length)
+
+        self._request(location, None, None, consume, sink.restart)
+
     def _get(self, url: str, offset: int | None, size: int | None) -> bytes:
         ranged = offset is not None and size is not None
 
-        def attempt() -> bytes:
-            request = urllib.request.Request(url)
-            if ranged:
-                request.add_header("Range", f"bytes={offset}-{offset + size - 1}")
-            try:
-                with urllib.request.urlopen(request, timeout=self.timeout) as response:
-                    body, status = response.read(), response.status
-                    content_range = response.headers.get("Content-Range", "")
-            except urllib.error.HTTPError as exc:
-                if exc.code in GONE:
-                    raise RemoteFileNotFound(f"{url}: HTTP {exc.code} {exc.reason}") from exc
-                if exc.code < 500 and exc.code != 429:
-                    raise RemoteError(f"{url}: HTTP {exc.code} {exc.reason}") from exc
-                raise  # a server error: retried
-            except (ValueError, http.client.InvalidURL) as exc:
-                raise RemoteError(f"{url}: not a URL this reader can fetch ({exc})") from exc
+        def consume(response: http.client.HTTPResponse, status: int, content_range: str) -> bytes:
+            body = response.read()
             if ranged and status == 206 and (match := _CONTENT_RANGE.match(content_range)):
                 expected = int(match.group(2)) - int(match.group(1)) + 1
                 if len(body) < expected:  # a body shorter than its own Content-Range: cut on the way
@@ -104,7 +109,44 @@ class HttpStorage(Storage):
                 body = body[offset:offset + size]
             return body
 
+        return self._request(url, offset, size, consume)
+
+    def _request(self, url: str, offset: int | None, size: int | None,
+                 consume: Callable[[http.client.HTTPResponse, int, str], T], before: Callable[[], None] | None = None
+                 ) -> T:
+        """One GET (a Range of `size` bytes from `offset` when given) answered by `consume(response, status,
+        Content-Range)`, every transport error retried inside the budget; `before` runs before each try."""
+        ranged = offset is not None and size is not None
+
+        def attempt() -> T:
+            if before is not None:
+                before()
+            request = urllib.request.Request(url)
+            if ranged:
+                request.add_header("Range", f"bytes={offset}-{offset + size - 1}")
+            try:
+                with urllib.request.urlopen(request, timeout=self.timeout) as response:
+                    return consume(response, response.status, response.headers.get("Content-Range", ""))
+            except urllib.error.HTTPError as exc:
+                if exc.code in GONE:
+                    raise RemoteFileNotFound(f"{url}: HTTP {exc.code} {exc.reason}") from exc
+                if exc.code < 500 and exc.code != 429:
+                    raise RemoteError(f"{url}: HTTP {exc.code} {exc.reason}") from exc
+                raise  # a server error: retried
+            except (ValueError, http.client.InvalidURL) as exc:
+                raise RemoteError(f"{url}: not a URL this reader can fetch ({exc})") from exc
+
         return with_retries(url, attempt, self.policy, TRANSIENT, lambda exc: describe_http_error(exc, self.timeout))
+
+
+class _Received:
+    """The length of a body received so far, where http.client.IncompleteRead wants the partial body itself."""
+
+    def __init__(self, count: int) -> None:
+        self.count = count
+
+    def __len__(self) -> int:
+        return self.count
 
 
 def describe_http_error(exc: BaseException, timeout: float) -> str:

@@ -66,7 +66,7 @@ def _fetch_together(folder: str, url: str, sha256: str, size: int, barrier, out:
 
     cache = ShardCache(folder)
     barrier.wait()
-    lease = cache.get(url, sha256, size, lambda: storage_for(url).read(url))
+    lease = cache.get(url, sha256, size, lambda sink: storage_for(url).read_into(url, sink))
     Path(out).write_bytes(bytes(lease.read()))
 
 
@@ -132,7 +132,7 @@ def test_bytes_that_do_not_match_the_manifest_are_not_cached(served, tmp_path: P
         cached(shard_set, cache).read_shard(1)
     assert not cache.path(entry["sha256"]).exists() and cache.size() == 0
     with pytest.raises(CacheError, match="not a sha256"):
-        cache.get("x", "../../etc/passwd", None, lambda: b"")
+        cache.get("x", "../../etc/passwd", None, lambda sink: None)
 
 
 def test_a_fetch_killed_half_way_leaves_no_entry_and_its_temp_is_removed(served, tmp_path: Path) -> None:
@@ -184,7 +184,7 @@ def test_a_reader_waiting_for_a_fetch_is_not_held_up_by_other_readers_leases(ser
     got: dict = {}
 
     def second_worker() -> None:
-        lease = cache.get(url + entry["path"], entry["sha256"], entry["bytes"], lambda: fetched.append("!") or b"")
+        lease = cache.get(url + entry["path"], entry["sha256"], entry["bytes"], lambda sink: fetched.append("!"))
         got["data"] = bytes(lease.read())
 
     thread = threading.Thread(target=second_worker, daemon=True)

@@ -223,3 +223,21 @@ def test_dataloader_workers_retry_and_skip_what_stays_unreadable(root, budget, t
         kept = torch_loader(url + "a/", skip_corrupt=True)
     assert "shard-000001" in str(caught.value) and "retry budget 1 s" in str(caught.value)
     assert sorted(kept) == sorted(ids[:2] + ids[4:])  # the unreadable shard skipped as corrupt, the rest read
+
+
+def test_a_body_cut_on_its_way_into_the_cache_is_fetched_again_from_its_first_byte(root, budget, tmp_path):
+    """The cache hashes and writes a download piece by piece (Storage.read_into): a try cut half way must leave
+    nothing of itself in the entry, and a body shorter than its Content-Length must count as cut (retried), not as
+    a whole file that fails its sha256."""
+    from smartpretrain.schema.storage.cache import ShardCache, cached
+
+    budget(20)
+    with faulty_server(root, {"a/shard-000000.tar": ["truncate"]}) as (url, plan):
+        (shard_set,) = ShardSet.resolve(url + "a/")
+        cache = ShardCache(tmp_path / "cache")
+        through_cache = cached(shard_set, cache)
+        assert bytes(through_cache.read_shard(0)) == (root / "a" / "shard-000000.tar").read_bytes()
+    assert plan.done == [("a/shard-000000.tar", "truncate")]
+    stored = cache.path(shard_set.entries[0]["sha256"])
+    assert stored.read_bytes() == (root / "a" / "shard-000000.tar").read_bytes()
+    assert [p.name for p in stored.parent.iterdir()] == [stored.name]  # no temp file left beside it
