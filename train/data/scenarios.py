@@ -6,8 +6,9 @@ splits by SAMPLE (sample_split.py): over all (rank, worker) pairs every scenario
 once per epoch, the shares differing by at most one, for any number of shards, workers or ranks. Each consumer's
 members of a shard are contiguous, so it fetches them with one range read (HTTP Range, object-store range, local
 read) and checks each against the shard record's `member_sha256`, the record against the manifest's
-`index_sha256`; sets without per-member digests are read and checked whole. Arrays are writable, so torch takes
-them without a copy or a "not writable" warning; `collate_scenarios` (pad_collate.py) batches them.
+`index_sha256`; sets without per-member digests are read and checked whole. While one shard is decoded the next is
+read and its members checked in a background thread (read_ahead.py, as ShardStream). Arrays are writable, so
+torch takes them without a copy or a "not writable" warning; `collate_scenarios` (pad_collate.py) batches them.
 
 Unlike ShardStream (the pre-training stream: equal counts per rank, resumable, weighted mixing), ranks here may
 get one sample more or less than each other: a DDP training loop over this dataset must tolerate uneven ends
@@ -17,6 +18,7 @@ get one sample more or less than each other: a DDP training loop over this datas
 from __future__ import annotations
 
 import os
+import threading
 from collections import OrderedDict
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -30,16 +32,12 @@ from smartpretrain.schema.mixing import warn_if_mixed
 from smartpretrain.schema.scenario import Scenario
 from smartpretrain.schema.shardfile import ShardError
 from smartpretrain.schema.shardset import LoadedShard
+from smartpretrain.schema.storage import is_url
 from smartpretrain.schema.storage.cache import ShardCache, cached
 from smartpretrain.schema.versioning import SchemaVersionError
+from smartpretrain.train.data.read_ahead import ReadAhead
 from smartpretrain.train.data.sample_split import consumer_positions
-from smartpretrain.train.data.verified import (
-    VerifiedMembers,
-    file_identity,
-    first_positions,
-    identity_tag,
-    local_file,
-)
+from smartpretrain.train.data.verified import VerifiedMembers, file_identity, first_positions, local_file, read_tag
 from torch.utils.data import IterableDataset, get_worker_info
 
 
@@ -111,29 +109,41 @@ class ScenarioDataset(IterableDataset):
         worker, num_workers = (info.id, info.num_workers) if info is not None else (0, 1)
         shard_ids, members = self.positions(worker, num_workers)
         spans = self._spans(shard_ids, members)
+        mine: dict[int, list[int]] = {}
+        for shard_id, member in zip(shard_ids.tolist(), members.tolist()):
+            mine.setdefault(shard_id, []).append(member)
         # Loaded spans kept while their members may still come (a shuffle window spans a few shards).
         keep = 2 + self.shuffle_buffer // max(1, min((c for c in self.counts if c), default=1)) if self.shuffle else 1
         cache: OrderedDict[int, tuple[LoadedShard | None, int]] = OrderedDict()
-        for shard_id, member in zip(shard_ids.tolist(), members.tolist()):
-            first, stop = spans[shard_id]
-            if shard_id not in cache:
-                cache[shard_id] = self._load(shard_id, first, stop)
-                while len(cache) > keep:
-                    cache.popitem(last=False)
-            loaded, tag = cache[shard_id]
-            if loaded is None:  # a shard that could not be read or checked, skipped
-                self.skipped += 1
-                continue
-            try:
-                blob = self._verified.blob(loaded, self._first[shard_id] + member, member - first, tag)
-                scenario = decode(blob, writable=True)
-            except (DecodeError, SchemaVersionError) as exc:
-                error = ShardError(f"{loaded.where}: sample {loaded.members[member - first][0]}: {exc}")
-                if not self.skip_corrupt:
-                    raise error from exc
-                self.skipped += 1
-                continue
-            yield scenario if self.transform is None else self.transform(scenario)
+        # As ShardStream: read ahead where it overlaps something (one worker, or remote shards).
+        ahead = num_workers <= 1 or any(is_url(shard_set.root) for shard_set in self.sets)
+        read_ahead = ReadAhead(lambda shard_id: self._load(shard_id, *spans[shard_id]),
+                               lambda shard_id, result, stop: self._check_ahead(shard_id, result, spans[shard_id],
+                                                                                mine[shard_id], stop),
+                               shard_ids if ahead else shard_ids[:0])
+        try:
+            for shard_id, member in zip(shard_ids.tolist(), members.tolist()):
+                first, stop = spans[shard_id]
+                if shard_id not in cache:
+                    cache[shard_id] = read_ahead.load(shard_id)
+                    while len(cache) > keep:
+                        cache.popitem(last=False)
+                loaded, tag = cache[shard_id]
+                if loaded is None:  # a shard that could not be read or checked, skipped
+                    self.skipped += 1
+                    continue
+                try:
+                    blob = self._verified.blob(loaded, self._first[shard_id] + member, member - first, tag)
+                    scenario = decode(blob, writable=True)
+                except (DecodeError, SchemaVersionError) as exc:
+                    error = ShardError(f"{loaded.where}: sample {loaded.members[member - first][0]}: {exc}")
+                    if not self.skip_corrupt:
+                        raise error from exc
+                    self.skipped += 1
+                    continue
+                yield scenario if self.transform is None else self.transform(scenario)
+        finally:
+            read_ahead.close()
 
     @staticmethod
     def _spans(shard_ids: np.ndarray, members: np.ndarray) -> dict[int, tuple[int, int]]:
@@ -155,10 +165,21 @@ class ScenarioDataset(IterableDataset):
             if path is None:
                 return shard_set.load_span(shard, first, stop, self.verify), 0
             whole = shard_set.load(shard, self.verify)
-            span = LoadedShard(whole.where, whole.data, whole.members[first:stop],
-                               None if whole.digests is None else whole.digests[first:stop])
-            return span, identity_tag(before, file_identity(path))
         except ShardError:
             if not self.skip_corrupt:
                 raise
             return None, 0
+        span = LoadedShard(whole.where, whole.data, whole.members[first:stop],
+                           None if whole.digests is None else whole.digests[first:stop])
+        tag, checked_whole = read_tag(shard_set, shard, path, before)
+        if checked_whole and whole.digests is not None:
+            self._verified.record_all(self._first[shard_id], len(whole.members), tag)
+        return span, tag
+
+    def _check_ahead(self, shard_id: int, result: tuple[LoadedShard | None, int], span: tuple[int, int],
+                     members: list[int], stop: threading.Event) -> None:
+        """In a read-ahead thread: check this worker's `members` of a loaded span (verified.py)."""
+        loaded, tag = result
+        if loaded is not None:  # the span's member 0 is the shard's member span[0]
+            self._verified.check_ahead(loaded, self._first[shard_id] + span[0], [m - span[0] for m in members], tag,
+                                       stop)

@@ -8,10 +8,12 @@ converter uses to trust a shard it wrote before (size + mtime, convert/inputs.py
 device and ctime (which no user call can set back). So each member's check is recorded, in memory shared by every
 DataLoader worker of the stream (inherited or pickled at worker start, like the stream's shared position), as the
 identity of the file it was checked in; a member whose file still has that identity is not hashed again. Bytes read
-from a server without a local copy have no file: they are always checked. The read-ahead thread checks the members
-this worker will take from the next shard while the current one is decoded (hashlib releases the GIL), so the
-first epoch's checks mostly leave the decoding thread too. A member whose check fails is never recorded: it is
-checked again where it is taken, which raises or skips it as before.
+from a server without a local copy have no file: they are always checked. A cache entry that this process just
+fetched was hashed whole as it was written (schema/storage/cache.py): its members are recorded at once, not hashed
+a second time (`read_tag`). The read-ahead threads (read_ahead.py) check the members this worker will take from a
+shard before the decoder reaches them (hashlib releases the GIL), so the first epoch's checks mostly leave the
+decoding thread too. A member whose check fails is never recorded: it is checked again where it is taken, which
+raises or skips it as before.
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ from __future__ import annotations
 import itertools
 import multiprocessing
 import os
+import threading
 from typing import Any
 
 from smartpretrain.schema.codec import DecodeError
@@ -56,6 +59,23 @@ def identity_tag(before: tuple[int, ...] | None, after: tuple[int, ...] | None) 
     return (hash(before) & (2**62 - 1)) | 1
 
 
+def read_tag(shard_set: ShardSet, shard: int, path: str | None, before: tuple[int, ...] | None) -> tuple[int, bool]:
+    """(the identity tag of the file shard `shard` was just read from, whether its bytes were checked whole when
+    that file was written). `before`: the file's identity before the read.
+
+    A cache entry is content-addressed and written only by the cache, whole (a rename), so what its path names
+    after the read is the file that was mapped (or a later copy of the same checked bytes): its identity then is
+    the tag, even when the entry appeared during the read (fetched by this process or another worker). It counts
+    as checked whole when this process wrote it and it still has the identity it had then
+    (ShardCache.verified_identity: hashed piece by piece on the way in)."""
+    after = file_identity(path)
+    storage = shard_set.storage
+    if isinstance(storage, CachedStorage) and after is not None:
+        written = storage.cache.verified_identity(str(shard_set.entries[shard]["sha256"]))
+        return identity_tag(after, after), written == after
+    return identity_tag(before, after), False
+
+
 def first_positions(counts: list[int]) -> list[int]:
     """The global sample position of each shard's first member (shards in order, `counts` samples each)."""
     return [0, *itertools.accumulate(counts)][:len(counts)]
@@ -78,11 +98,21 @@ class VerifiedMembers:
         self._tags[position] = tag
         return blob
 
-    def check_ahead(self, loaded: LoadedShard, first_position: int, members: list[int], tag: int) -> None:
-        """Check `members` of `loaded` now (the read-ahead thread) and record those that pass."""
+    def record_all(self, first_position: int, count: int, tag: int) -> None:
+        """Record `count` members from global position `first_position` as checked in the file tagged `tag` (their
+        whole shard was checked: read_tag)."""
+        if tag and self._tags is not None and count > 0:
+            self._tags[first_position:first_position + count] = [tag] * count
+
+    def check_ahead(self, loaded: LoadedShard, first_position: int, members: list[int], tag: int,
+                    stop: threading.Event | None = None) -> None:
+        """Check `members` of `loaded` now (a read-ahead thread) and record those that pass; stop early once `stop`
+        is set (its reader is done)."""
         if loaded.digests is None or not tag or self._tags is None:
             return
         for member in members:
+            if stop is not None and stop.is_set():
+                return
             position = first_position + member
             if self._tags[position] != tag:
                 try:

@@ -57,3 +57,33 @@ def test_a_shard_changed_after_an_epoch_is_checked_again(tmp_path: Path, reader:
     data.set_epoch(1)
     with pytest.raises(ShardError, match=r"shard-000002.tar: sample .*sha256"):
         list(data)
+
+
+@pytest.mark.parametrize("reader", ["stream", "dataset"])
+def test_a_cache_entry_this_process_fetched_is_not_hashed_member_by_member(tmp_path: Path,
+                                                                            monkeypatch: pytest.MonkeyPatch,
+                                                                            reader: str) -> None:
+    """The cache hashed the download whole on its way in; a process that did not write the entry (here: a fresh
+    reader, whose cache object wrote nothing) checks every member it takes, once; an entry changed in place after
+    it was written is checked again."""
+    from logged_server import logged_server
+
+    write_synthetic_set(tmp_path / "www" / "s", 40, 8)
+    calls = _count_checks(monkeypatch)
+
+    def make(url: str):
+        return ShardStream([url], cache_dir=tmp_path / "cache") if reader == "stream" else \
+            ScenarioDataset(url, cache_dir=tmp_path / "cache")
+
+    with logged_server(tmp_path / "www") as (url, _):
+        fetching = make(url + "s/")
+        assert len(list(fetching)) == 40 and calls[0] == 0  # fetched, hashed whole as written: no member check
+        calls[0] = 0
+        second = make(url + "s/")  # did not write the entries: each member checked once
+        assert len(list(second)) == 40 and calls[0] == 40
+        entry = next(p for p in (tmp_path / "cache" / "objects").glob("*/*") if not p.name.startswith("."))
+        with open(entry, "r+b") as f:  # rewritten in place with the same bytes: the identity changes
+            f.write(entry.read_bytes())
+        calls[0] = 0
+        fetching.set_epoch(1)
+        assert len(list(fetching)) == 40 and calls[0] == 8  # that shard's members, checked again
