@@ -35,6 +35,7 @@ from smartpretrain.schema.shardset import LoadedShard
 from smartpretrain.schema.storage import is_url
 from smartpretrain.schema.storage.cache import ShardCache, cached
 from smartpretrain.schema.versioning import SchemaVersionError
+from smartpretrain.train.data import worker_transport
 from smartpretrain.train.data.read_ahead import ReadAhead
 from smartpretrain.train.data.sample_split import consumer_positions
 from smartpretrain.train.data.verified import VerifiedMembers, file_identity, first_positions, local_file, read_tag
@@ -107,6 +108,8 @@ class ScenarioDataset(IterableDataset):
     def __iter__(self) -> Iterator[Any]:
         info = get_worker_info()
         worker, num_workers = (info.id, info.num_workers) if info is not None else (0, 1)
+        if info is not None:
+            worker_transport.install()  # scenarios to the main process through shared memory, not the pipe
         shard_ids, members = self.positions(worker, num_workers)
         spans = self._spans(shard_ids, members)
         mine: dict[int, list[int]] = {}

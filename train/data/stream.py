@@ -56,6 +56,7 @@ from smartpretrain.schema.shardset import LoadedShard, ShardSet
 from smartpretrain.schema.storage import is_url
 from smartpretrain.schema.storage.cache import ShardCache, cached
 from smartpretrain.schema.versioning import SchemaVersionError
+from smartpretrain.train.data import worker_transport
 from smartpretrain.train.data.plan import (
     consumed_intervals,
     epoch_order,
@@ -271,6 +272,8 @@ class ShardStream(IterableDataset):
             self._follow_shared()
         info = get_worker_info()
         worker, num_workers = (info.id, info.num_workers) if info is not None else (0, 1)
+        if info is not None:
+            worker_transport.install()  # scenarios to the main process through shared memory, not the pipe
         shard_ids, member_ids = self.positions(worker, num_workers)
         keep = math.ceil((self.shuffle_buffer + num_workers * self.batch_size) / self._typical_count) + 2
         cache: OrderedDict[int, tuple[LoadedShard | None, int]] = OrderedDict()
