@@ -2,15 +2,16 @@
 
 A reader (ShardStream, ScenarioDataset) decodes one shard at a time. Reading the next one (a download, a cache
 fill, a map) and hashing the members it will take from it (verified.py) leave the decoding thread for one
-background thread; hashlib, file reads and socket reads release the GIL, so this overlaps on a second core. The
-first shard, read where it is first asked for, has nothing to overlap with: a second thread checks its members in
-the order they will be decoded, and the decoder, which is slower than hashing, finds them checked after the first
-few. Nothing here decides what is trusted: a member the checker has not recorded is checked by the decoder itself
-(verified.py), and errors surface in `load`, in the caller's thread.
+background thread; hashlib, file reads and socket reads release the GIL, so this overlaps on a second core. A
+shard is handed to the decoder only once its check is over, so no member is hashed by both threads (the first
+shard, read where it is first asked for, is checked by the decoder as it goes: a second thread checking it at the
+same time hashed some members twice and competed with the decoder for the GIL). Nothing here decides what is
+trusted: a member the thread has not recorded is checked by the decoder itself (verified.py), and errors surface
+in `load`, in the caller's thread.
 
-`close` stops both threads between two members and waits for them: no background thread touches a shard's memory
-map once its reader is done (a file rewritten after the loop, while a thread still hashed its map, would be a bus
-error, not an exception).
+`close` stops the thread's check between two members and waits for it: no background thread touches a shard's
+memory map once its reader is done (a file rewritten after the loop, while a thread still hashed its map, would be
+a bus error, not an exception).
 """
 
 from __future__ import annotations
@@ -27,9 +28,8 @@ class ReadAhead:
     """Loads shards in the order of their first use, one shard ahead, in a background thread.
 
     `load(shard)` returns `load_now(shard)`'s result, read ahead in the thread (and handed to `check(shard, result,
-    stop)` there, which checks the members to come until the event `stop` is set) when it was, else read now and
-    checked in a second thread. It also starts reading the next shard of the first-use order. `shard_ids` empty:
-    no threads at all.
+    stop)` there, which checks the members to come until the event `stop` is set) when it was, else read now. It
+    also starts reading the next shard of the first-use order. `shard_ids` empty: no thread at all.
     """
 
     def __init__(self, load_now: Callable[[int], Any], check: Callable[[int, Any, threading.Event], None],
@@ -38,10 +38,8 @@ class ReadAhead:
         self._order = shard_ids[np.sort(first)].tolist()
         self._next = {shard: self._order[i + 1] for i, shard in enumerate(self._order[:-1])}
         self._read, self._check = load_now, check
-        self._threads = bool(self._order)
         self._stop = threading.Event()
         self._pool: ThreadPoolExecutor | None = None
-        self._checker: ThreadPoolExecutor | None = None
         self._pending: dict[int, Future] = {}
         self._requested: set[int] = set()  # each shard is read ahead at most once (a reload after eviction is not)
 
@@ -53,14 +51,7 @@ class ReadAhead:
             if self._pool is None:
                 self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="shard-read-ahead")
             self._pending[upcoming] = self._pool.submit(self._load_and_check, upcoming)
-        if future is not None:
-            return future.result()
-        result = self._read(shard_id)
-        if self._threads:
-            if self._checker is None:
-                self._checker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="shard-check-ahead")
-            self._checker.submit(self._check, shard_id, result, self._stop)
-        return result
+        return self._read(shard_id) if future is None else future.result()
 
     def _load_and_check(self, shard_id: int) -> Any:
         result = self._read(shard_id)
@@ -69,10 +60,9 @@ class ReadAhead:
         return result
 
     def close(self) -> None:
-        """Stop the checks at the next member and wait for both threads (a read in progress ends first)."""
+        """Stop the check at the next member and wait for the thread (a read in progress ends first)."""
         self._stop.set()
-        for pool in (self._pool, self._checker):
-            if pool is not None:
-                pool.shutdown(wait=True, cancel_futures=True)
-        self._pool = self._checker = None
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool = None
         self._pending.clear()

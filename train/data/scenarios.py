@@ -7,7 +7,8 @@ once per epoch, the shares differing by at most one, for any number of shards, w
 members of a shard are contiguous, so it fetches them with one range read (HTTP Range, object-store range, local
 read) and checks each against the shard record's `member_sha256`, the record against the manifest's
 `index_sha256`; sets without per-member digests are read and checked whole. While one shard is decoded the next is
-read and its members checked in a background thread (read_ahead.py, as ShardStream). Arrays are writable, so
+read and its members checked in a background thread (read_ahead.py), and DataLoader workers hand scenarios over
+through shared memory (worker_transport.py), as ShardStream's do. Arrays are writable, so
 torch takes them without a copy or a "not writable" warning; `collate_scenarios` (pad_collate.py) batches them.
 
 Unlike ShardStream (the pre-training stream: equal counts per rank, resumable, weighted mixing), ranks here may

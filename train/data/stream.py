@@ -25,6 +25,9 @@ reads shards through schema's ShardSet (local paths and URLs alike, every read c
    checks: verified.py) the next shard this worker will need, and the first shard's members are checked ahead of
    the decoder; file reads and hashlib release the GIL. Not with several DataLoader workers over local shards,
    where the workers already use the cores. A sample is only yielded once its bytes have passed their check.
+4. Hand-over (worker_transport.py). A DataLoader worker's scenarios reach the main process through a shared-memory
+   ring of the worker's own, not pickled through the result pipe: the main process, which every batch goes
+   through, spends less than half the time per scenario.
 
 A worker reads only the shards its positions need and keeps the last few (enough for a shuffle window) in memory.
 With `persistent_workers=True` DataLoader workers keep their copy of the stream across iterations; call

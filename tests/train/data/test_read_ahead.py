@@ -28,7 +28,7 @@ def test_each_shard_is_read_once_and_returned_where_it_is_asked_for() -> None:
     where = dict(reads)
     assert where[2] == threading.current_thread().name  # the first, read where it is asked for; the others ahead
     assert where[0].startswith("shard-read-ahead") and where[1].startswith("shard-read-ahead")
-    assert sorted(checked) == [0, 1, 2]
+    assert sorted(checked) == [0, 1]  # the shards read ahead; the first is checked by its decoder
 
 
 def test_close_stops_the_checks_and_waits_for_them() -> None:
@@ -44,13 +44,13 @@ def test_close_stops_the_checks_and_waits_for_them() -> None:
         state["in_check"] = False
 
     ahead = ReadAhead(lambda shard: shard, slow_check, np.array([0, 1]))
-    ahead.load(0)  # read now: its members are checked in the second thread
+    ahead.load(0)  # read now; shard 1 is read ahead and its members checked in the thread
     assert started.wait(5)
     began = time.perf_counter()
     ahead.close()
     assert not state["in_check"], "close returned while a thread still worked on a shard"
     assert time.perf_counter() - began < 1.5, "close waited for the whole check instead of stopping it"
-    assert not [t for t in threading.enumerate() if t.name.startswith(("shard-read-ahead", "shard-check-ahead"))]
+    assert not [t for t in threading.enumerate() if t.name.startswith("shard-read-ahead")]
 
 
 def test_no_threads_without_shards() -> None:
