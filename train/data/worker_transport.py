@@ -48,8 +48,13 @@ class _Ring:
         self.path = os.path.join(SHM_FOLDER, f"smartpretrain-{os.getpid()}-{secrets.token_hex(6)}")
         fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_EXCL, 0o600)
         try:
-            os.ftruncate(fd, HEADER + RING_BYTES)
+            # the space reserved now: a small /dev/shm (a container's default 64 MB) is an OSError here, and the
+            # scenarios go the default way, instead of a SIGBUS at the first write past what tmpfs can hold
+            os.posix_fallocate(fd, 0, HEADER + RING_BYTES)
             self.map = mmap.mmap(fd, HEADER + RING_BYTES)
+        except OSError:
+            _remove(self.path)
+            raise
         finally:
             os.close(fd)
         self.released = np.frombuffer(self.map, dtype=np.int64, count=1)

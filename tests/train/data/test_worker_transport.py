@@ -81,3 +81,19 @@ def test_a_full_ring_pickles_the_default_way_and_never_overwrites(monkeypatch: p
         for attached in worker_transport._attached.values():
             attached.close()
         worker_transport._attached.clear()
+
+
+@pytest.mark.skipif(not os.path.isdir(worker_transport.SHM_FOLDER), reason="no /dev/shm on this system")
+def test_a_shared_memory_too_small_for_the_ring_falls_back_and_leaves_no_file(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A container's default /dev/shm is 64 MB: the ring's space is reserved up front, so a /dev/shm without room
+    is an error at install (scenarios pickled the default way), never a SIGBUS at a later write."""
+    def no_room(fd: int, offset: int, length: int) -> None:
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(os, "posix_fallocate", no_room)
+    monkeypatch.setattr(worker_transport, "_ring", None)
+    monkeypatch.setattr(ForkingPickler, "_extra_reducers", dict(ForkingPickler._extra_reducers))
+    before = _ours()
+    assert not worker_transport.install()
+    assert worker_transport._ring is None and _ours() == before
+    assert not _via_ring(ForkingPickler.dumps(synthetic_scenario(0)))
