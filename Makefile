@@ -24,7 +24,7 @@ TORCHRUN_NODES = $(BIN)/torchrun --nnodes $(NNODES) --nproc-per-node $(NPROC) --
 	--rdzv-endpoint $(RDZV_ENDPOINT) --rdzv-id $(RDZV_ID)
 SP_TRAIN = $(if $(filter-out 1,$(NNODES)),$(TORCHRUN_NODES) -m smartpretrain.train.cli,$(if $(filter-out 0,$(GPUS)),$(BIN)/torchrun --standalone --nproc-per-node $(GPUS) -m smartpretrain.train.cli,$(BIN)/sp-train))
 
-.PHONY: install test lint demo demo-shards pretrain bench gpu-check clean-demo help
+.PHONY: install test lint docs demo demo-shards pretrain bench gpu-check clean-demo help
 
 help:
 	@echo "make install   create $(VENV) (torch CPU wheel first, then the package with all extras + test, and WOMD protos)"
@@ -36,6 +36,7 @@ help:
 	@echo "make gpu-check the device check (bench/gpu_check.sh: speed, memory, precision, compile, NCCL, pipeline)"
 	@echo "make test      run the test suite (pytest)"
 	@echo "make lint      ruff"
+	@echo "make docs      the documentation site into site/ (mkdocs build --strict; installs the [docs] extra once)"
 	@echo "make bench     conversion and codec benchmarks (prints ratios; minutes)"
 
 install:
@@ -53,6 +54,14 @@ test:
 
 lint:
 	$(BIN)/ruff check .
+
+# The site: mkdocs-material + mkdocstrings. The [docs] extra is installed on first use (not by `make install`,
+# which stays the toolkit's install); NO_MKDOCS_2_WARNING silences mkdocs-material's banner about mkdocs 2.
+docs: $(BIN)/mkdocs
+	NO_MKDOCS_2_WARNING=1 $(BIN)/mkdocs build --strict --site-dir site
+
+$(BIN)/mkdocs:
+	$(BIN)/pip install --quiet -e ".[docs]"
 
 # The whole story on a laptop: pre-train HiVT-64 on the mix of all three datasets, fine-tune on AV2 from the
 # pre-trained encoder and from scratch with the same budget, evaluate both on AV2 val, draw predictions.
