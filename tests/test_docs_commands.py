@@ -389,7 +389,7 @@ def prose(path: Path) -> str:
 
 
 def test_flags_in_prose_exist() -> None:
-    known = cli_options() | set().union(*OTHER_TOOLS.values())
+    known = cli_options() | set().union(*OTHER_TOOLS.values()) | {"--help", "--version"}
     bench_flags = {script: set(re.findall(r"add_argument\(\s*\"(--[a-z0-9-]+)\"", script.read_text()))
                    for script in (REPO / "bench").glob("*.py")}
     known |= set().union(*bench_flags.values())
