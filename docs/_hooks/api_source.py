@@ -12,6 +12,8 @@ from __future__ import annotations
 import importlib.util
 from pathlib import Path
 
+from mkdocs.plugins import event_priority
+
 LAYERS = ("schema", "convert", "train")
 
 
@@ -26,6 +28,7 @@ def layer_folder(layer: str, checkout: Path) -> Path:
     return checkout / layer
 
 
+@event_priority(100)  # before mkdocstrings' on_config, which reads the handler's paths
 def on_config(config, **kwargs):
     checkout = Path(config.config_file_path).resolve().parent
     package = checkout / "build" / "docs-api" / "smartpretrain"
