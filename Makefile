@@ -27,7 +27,7 @@ SP_TRAIN = $(if $(filter-out 1,$(NNODES)),$(TORCHRUN_NODES) -m smartpretrain.tra
 .PHONY: install test lint docs demo demo-shards pretrain bench gpu-check clean-demo help
 
 help:
-	@echo "make install   create $(VENV) (torch CPU wheel first, then the package with all extras + test, and WOMD protos)"
+	@echo "make install   create $(VENV) (torch CPU wheel first, then the package with all extras + test + docs, and WOMD protos)"
 	@echo "make demo      generate small AV1/AV2/WOMD samples, convert, pre-train HiVT-64 on the mix, fine-tune"
 	@echo "               on AV2 (pre-trained vs scratch), evaluate both, draw predictions (~6 min on 2 cores)"
 	@echo "make pretrain  SmartPretrain MODEL=$(MODEL) on SHARDS (default: the demo's train shards, made if missing);"
@@ -36,7 +36,7 @@ help:
 	@echo "make gpu-check the device check (bench/gpu_check.sh: speed, memory, precision, compile, NCCL, pipeline)"
 	@echo "make test      run the test suite (pytest)"
 	@echo "make lint      ruff"
-	@echo "make docs      the documentation site into site/ (mkdocs build --strict; installs the [docs] extra once)"
+	@echo "make docs      the documentation site into site/ (mkdocs build --strict)"
 	@echo "make bench     conversion and codec benchmarks (prints ratios; minutes)"
 
 install:
@@ -44,7 +44,7 @@ install:
 	$(BIN)/pip install --quiet --upgrade pip
 	# torch first and pinned: anything that pulls plain `torch` later would otherwise fetch a multi-GB CUDA build
 	$(BIN)/pip install --quiet $(TORCH)
-	$(BIN)/pip install --quiet $(TORCH) -e ".[all,test]"
+	$(BIN)/pip install --quiet $(TORCH) -e ".[all,test,docs]"
 	# Waymo Open Motion protos without TensorFlow (scenario_pb2 imports with protobuf 3.20-7.x)
 	$(BIN)/pip install --quiet --no-deps waymo-open-dataset-tf-2-12-0==1.6.7
 	$(BIN)/python -c "import torch, smartpretrain.schema, smartpretrain.convert; from waymo_open_dataset.protos import scenario_pb2; print('installed: torch', torch.__version__)"
@@ -55,8 +55,8 @@ test:
 lint:
 	$(BIN)/ruff check .
 
-# The site: mkdocs-material + mkdocstrings. The [docs] extra is installed on first use (not by `make install`,
-# which stays the toolkit's install); NO_MKDOCS_2_WARNING silences mkdocs-material's banner about mkdocs 2.
+# The site: mkdocs-material + mkdocstrings, the [docs] extra (`make install` installs it; a venv made before gets
+# it on first use); NO_MKDOCS_2_WARNING silences mkdocs-material's banner about mkdocs 2.
 docs: $(BIN)/mkdocs
 	NO_MKDOCS_2_WARNING=1 $(BIN)/mkdocs build --strict --site-dir site
 
