@@ -24,10 +24,10 @@ TORCHRUN_NODES = $(BIN)/torchrun --nnodes $(NNODES) --nproc-per-node $(NPROC) --
 	--rdzv-endpoint $(RDZV_ENDPOINT) --rdzv-id $(RDZV_ID)
 SP_TRAIN = $(if $(filter-out 1,$(NNODES)),$(TORCHRUN_NODES) -m smartpretrain.train.cli,$(if $(filter-out 0,$(GPUS)),$(BIN)/torchrun --standalone --nproc-per-node $(GPUS) -m smartpretrain.train.cli,$(BIN)/sp-train))
 
-.PHONY: install test lint demo demo-train demo-shards pretrain bench gpu-check clean-demo help
+.PHONY: install test lint docs demo demo-train demo-shards pretrain bench gpu-check clean-demo help
 
 help:
-	@echo "make install   create $(VENV) (torch CPU wheel first, then the package with all extras + test, and WOMD protos)"
+	@echo "make install   create $(VENV) (torch CPU wheel first, then the package with all extras + test + docs, and WOMD protos)"
 	@echo "make demo      generate small AV1/AV2/WOMD samples, convert, pre-train Forecast-MAE-32 on the mix, fine-tune"
 	@echo "               on AV2 (pre-trained vs scratch), evaluate both next to constant velocity, draw predictions"
 	@echo "               (< 10 min on 2 cores; DEMO_PRETRAIN_STEPS, DEMO_FINETUNE_STEPS, DEMO_MODEL, DEMO_SEED ...)"
@@ -38,6 +38,7 @@ help:
 	@echo "make gpu-check the device check (bench/gpu_check.sh: speed, memory, precision, compile, NCCL, pipeline)"
 	@echo "make test      run the test suite (pytest)"
 	@echo "make lint      ruff"
+	@echo "make docs      the documentation site into site/ (mkdocs build --strict)"
 	@echo "make bench     conversion and codec benchmarks (prints ratios; minutes)"
 
 install:
@@ -45,7 +46,7 @@ install:
 	$(BIN)/pip install --quiet --upgrade pip
 	# torch first and pinned: anything that pulls plain `torch` later would otherwise fetch a multi-GB CUDA build
 	$(BIN)/pip install --quiet $(TORCH)
-	$(BIN)/pip install --quiet $(TORCH) -e ".[all,test]"
+	$(BIN)/pip install --quiet $(TORCH) -e ".[all,test,docs]"
 	# Waymo Open Motion protos without TensorFlow (scenario_pb2 imports with protobuf 3.20-7.x)
 	$(BIN)/pip install --quiet --no-deps waymo-open-dataset-tf-2-12-0==1.6.7
 	$(BIN)/python -c "import torch, smartpretrain.schema, smartpretrain.convert; from waymo_open_dataset.protos import scenario_pb2; print('installed: torch', torch.__version__)"
@@ -55,6 +56,14 @@ test:
 
 lint:
 	$(BIN)/ruff check .
+
+# The site: mkdocs-material + mkdocstrings, the [docs] extra (`make install` installs it; a venv made before gets
+# it on first use); NO_MKDOCS_2_WARNING silences mkdocs-material's banner about mkdocs 2.
+docs: $(BIN)/mkdocs
+	NO_MKDOCS_2_WARNING=1 $(BIN)/mkdocs build --strict --site-dir site
+
+$(BIN)/mkdocs:
+	$(BIN)/pip install --quiet -e ".[docs]"
 
 # The whole story on a laptop: pre-train DEMO_MODEL with SmartPretrain on the mix of all three datasets, fine-tune
 # on AV2 from the pre-trained encoder and from scratch with the same budget, evaluate both on AV2 val next to the
