@@ -34,8 +34,8 @@ def evaluate_runs(
         "default: on when the tensorboard package is installed.")] = None,
     constant_velocity: Annotated[bool, typer.Option(
         "--constant-velocity", help="Add a constant-velocity row (no learning: every agent keeps the velocity of "
-        "its last two observed steps), scored on the same agents and horizon as the first run (without runs: the "
-        "data's own horizon).")] = False,
+        "its last two observed steps), scored on the same agents at each dataset's benchmark horizon, reading the "
+        "first run's history steps (without runs: every step up to the current one).")] = False,
 ) -> None:
     """minADE, minFDE, MR (2 m) and brier-minFDE for K = 6 and K = 1 on each --shards set (best mode by endpoint).
 
