@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import inspect
 import os
 from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
@@ -12,6 +13,19 @@ import typer
 from smartpretrain.train.runtime.options import OptionError
 from smartpretrain.train.runtime.run_config import SHARDS_HELP, RunConfig, parse_model_options
 from smartpretrain.train.tasks.scoring import SCORED_SETS
+
+
+def run_output_parameters() -> list[inspect.Parameter]:
+    """--progress and --tensorboard, the same on every training command (pretrain, finetune)."""
+    keyword = inspect.Parameter.KEYWORD_ONLY
+    return [
+        inspect.Parameter("progress", keyword, annotation=bool, default=typer.Option(
+            True, "--progress/--no-progress", help="tqdm progress bar.")),
+        inspect.Parameter("tensorboard", keyword, annotation=bool | None, default=typer.Option(
+            None, "--tensorboard/--no-tensorboard", show_default=False,
+            help="TensorBoard event files in RUN/tensorboard/ beside metrics.csv (`tensorboard --logdir RUN`); "
+            "default: on when the tensorboard package is installed.")),
+    ]
 
 
 def is_main_process() -> bool:

@@ -14,6 +14,7 @@ from smartpretrain.train.commands.common import (
     is_main_process,
     refuse_used_out,
     resumed_config,
+    run_output_parameters,
 )
 from smartpretrain.train.commands.run_options import config_option, layered, run_command
 from smartpretrain.train.runtime.options import OptionError
@@ -29,12 +30,7 @@ def fixed_parameters() -> list[inspect.Parameter]:
         config_option(),
         inspect.Parameter("resume", keyword, annotation=Path | None, default=typer.Option(
             None, help="Continue a fine-tuning run in its folder, with its stored options (as pretrain --resume).")),
-        inspect.Parameter("progress", keyword, annotation=bool, default=typer.Option(
-            True, "--progress/--no-progress", help="tqdm progress bar.")),
-        inspect.Parameter("tensorboard", keyword, annotation=bool | None, default=typer.Option(
-            None, "--tensorboard/--no-tensorboard", show_default=False,
-            help="TensorBoard event files in RUN/tensorboard/ beside metrics.csv (`tensorboard --logdir RUN`); "
-            "default: on when the tensorboard package is installed.")),
+        *run_output_parameters(),
     ]
 
 

@@ -15,6 +15,7 @@ from smartpretrain.train.commands.common import (
     is_main_process,
     refuse_used_out,
     resumed_config,
+    run_output_parameters,
 )
 from smartpretrain.train.commands.run_options import config_option, layered, objective_options, run_command
 from smartpretrain.train.runtime.objectives import OBJECTIVES
@@ -41,12 +42,7 @@ def fixed_parameters() -> list[inspect.Parameter]:
             "where --shards are (their contents are checked).")),
         inspect.Parameter("stop_after_steps", keyword, annotation=int | None, default=typer.Option(
             None, help="Leave after N steps with a checkpoint (schedules unchanged; --resume goes on).")),
-        inspect.Parameter("progress", keyword, annotation=bool, default=typer.Option(
-            True, "--progress/--no-progress", help="tqdm progress bar.")),
-        inspect.Parameter("tensorboard", keyword, annotation=bool | None, default=typer.Option(
-            None, "--tensorboard/--no-tensorboard", show_default=False,
-            help="TensorBoard event files in RUN/tensorboard/ beside metrics.csv (`tensorboard --logdir RUN`); "
-            "default: on when the tensorboard package is installed.")),
+        *run_output_parameters(),
     ]
 
 
