@@ -34,6 +34,7 @@ from typing import Any
 import numpy as np
 import pytest
 import torch
+from scene_transforms import transformed
 from smartpretrain.convert.argoverse1.city_map import map_fingerprint
 from smartpretrain.convert.argoverse1.read import read_scenario as read_av1
 from smartpretrain.convert.argoverse1.write import write_sample as write_av1
@@ -156,21 +157,6 @@ def cropped(scenario: Scenario, keep_m: float, max_agents: int) -> Scenario:
         external_edge_target_id=scenario.external_edge_target_id[external],
         signal_lane=new_index[scenario.signal_lane[signals]].astype(np.int32),
         signal_stop_point=scenario.signal_stop_point[signals], signal_state=scenario.signal_state[:, signals])
-
-
-def transformed(scenario: Scenario, angle: float, shift: tuple[float, float]) -> Scenario:
-    """The whole scene rotated by `angle` about the origin, then shifted. Positions stay float64 (the float32
-    originals are exact in float64), so that the two scenes differ by the transform only."""
-    c, s = math.cos(angle), math.sin(angle)
-    rot = np.array([[c, -s], [s, c]])
-    position = scenario.position.astype(np.float64)
-    position[..., :2] = position[..., :2] @ rot.T + np.asarray(shift)
-    position[~scenario.valid] = 0.0
-    heading = np.where(scenario.valid, (scenario.heading + angle + np.pi) % (2 * np.pi) - np.pi, 0.0)
-    velocity = np.where(scenario.valid[..., None], scenario.velocity @ rot.T, 0.0)
-    points = scenario.map_points.astype(np.float64)
-    points[:, :2] = points[:, :2] @ rot.T + np.asarray(shift)
-    return scenario.replace(position=position, heading=heading, velocity=velocity, map_points=points)
 
 
 @pytest.fixture(scope="module")

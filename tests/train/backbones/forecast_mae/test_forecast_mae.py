@@ -10,6 +10,7 @@ import math
 import numpy as np
 import pytest
 import torch
+from scene_transforms import transformed
 from smartpretrain.convert.argoverse1.city_map import map_fingerprint
 from smartpretrain.convert.argoverse1.read import read_scenario as read_av1
 from smartpretrain.convert.argoverse1.write import write_sample as write_av1
@@ -53,20 +54,6 @@ def datasets(tmp_path_factory: pytest.TempPathFactory, av2: list[Scenario]) -> d
 def model() -> Backbone:
     torch.manual_seed(0)
     return build("forecast_mae32").eval()
-
-
-def transformed(scenario: Scenario, angle: float, shift: tuple[float, float]) -> Scenario:
-    """The scene rotated by `angle` about the origin then shifted (positions, headings, velocities, map), float64."""
-    c, s = math.cos(angle), math.sin(angle)
-    rot = np.array([[c, -s], [s, c]])
-    position = scenario.position.astype(np.float64)
-    position[..., :2] = position[..., :2] @ rot.T + np.asarray(shift)
-    position[~scenario.valid] = 0.0
-    heading = np.where(scenario.valid, (scenario.heading + angle + np.pi) % (2 * np.pi) - np.pi, 0.0)
-    velocity = np.where(scenario.valid[..., None], scenario.velocity @ rot.T, 0.0)
-    points = scenario.map_points.astype(np.float64)
-    points[:, :2] = points[:, :2] @ rot.T + np.asarray(shift)
-    return scenario.replace(position=position, heading=heading, velocity=velocity, map_points=points)
 
 
 # --- size and layers -------------------------------------------------------------------------------------------

@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from scene_transforms import transformed
 from smartpretrain.convert.argoverse1.city_map import map_fingerprint
 from smartpretrain.convert.argoverse1.read import read_scenario as read_av1
 from smartpretrain.convert.argoverse1.write import write_sample as write_av1
@@ -63,20 +64,6 @@ def small(scenario: Scenario, keep_m: float = 40.0) -> Scenario:
 
 def future_of(scenario: Scenario) -> int:
     return scenario.num_native_steps - scenario.current_step - 1
-
-
-def transformed(scenario: Scenario, angle: float, shift: tuple[float, float]) -> Scenario:
-    """The whole scene rotated by `angle` about the origin, then shifted (float64 positions: exact inputs)."""
-    c, s = math.cos(angle), math.sin(angle)
-    rot = np.array([[c, -s], [s, c]])
-    position = scenario.position.astype(np.float64)
-    position[..., :2] = position[..., :2] @ rot.T + np.asarray(shift)
-    position[~scenario.valid] = 0.0
-    heading = np.where(scenario.heading_valid, (scenario.heading + angle + np.pi) % (2 * np.pi) - np.pi, 0.0)
-    velocity = np.where(scenario.valid[..., None], scenario.velocity @ rot.T, 0.0)
-    points = scenario.map_points.astype(np.float64)
-    points[:, :2] = points[:, :2] @ rot.T + np.asarray(shift)
-    return scenario.replace(position=position, heading=heading, velocity=velocity, map_points=points)
 
 
 def tensors_of(batch: QCNetBatch) -> dict[str, torch.Tensor]:
