@@ -31,7 +31,6 @@ def _dense_layout(batch: torch.Tensor, num_groups: int, max_size: int | None) ->
     return rank, max_size
 
 
-@torch.compiler.disable  # data-dependent (the edge count); eager under --compile: a graph break either way
 def radius(
     src_pos: torch.Tensor,
     dst_pos: torch.Tensor,
@@ -57,6 +56,43 @@ def radius(
     bounds are enough: a collate knows them on the host). Masked nodes are masked in the blocks rather than
     selected out, which would be a host read each.
     """
+    if torch.compiler.is_compiling():  # traced by torch.compile: run it eagerly, outside the graph
+        return _radius_outside_graph()(src_pos, dst_pos, r, src_batch, dst_batch, src_mask=src_mask,
+                                       dst_mask=dst_mask, num_groups=num_groups, src_max_size=src_max_size,
+                                       dst_max_size=dst_max_size, exclude_self=exclude_self)
+    return _radius(src_pos, dst_pos, r, src_batch, dst_batch, src_mask=src_mask, dst_mask=dst_mask,
+                   num_groups=num_groups, src_max_size=src_max_size, dst_max_size=dst_max_size,
+                   exclude_self=exclude_self)
+
+
+_RADIUS_OUTSIDE_GRAPH = None
+
+
+def _radius_outside_graph():
+    """`_radius` excluded from torch.compile's graphs (data-dependent: the edge count sizes the result, a graph
+    break either way). Made on first use, not at import: `torch.compiler.disable` imports torch._dynamo, ~1.7 s
+    that every process importing a backbone paid, compiled or not."""
+    global _RADIUS_OUTSIDE_GRAPH
+    if _RADIUS_OUTSIDE_GRAPH is None:
+        _RADIUS_OUTSIDE_GRAPH = torch.compiler.disable(_radius)
+    return _RADIUS_OUTSIDE_GRAPH
+
+
+def _radius(
+    src_pos: torch.Tensor,
+    dst_pos: torch.Tensor,
+    r: float,
+    src_batch: torch.Tensor | None = None,
+    dst_batch: torch.Tensor | None = None,
+    *,
+    src_mask: torch.Tensor | None = None,
+    dst_mask: torch.Tensor | None = None,
+    num_groups: int | None = None,
+    src_max_size: int | None = None,
+    dst_max_size: int | None = None,
+    exclude_self: bool = False,
+) -> torch.Tensor:
+    """The body of `radius` (its docstring says what it returns)."""
     device = src_pos.device
     if src_batch is None:
         src_batch = torch.zeros(src_pos.shape[0], dtype=torch.long, device=device)
