@@ -1,6 +1,6 @@
 """`--model-option parity=official|project`: one switch for every documented deviation of a family.
 
-`project` (the default) is this project's behaviour: the deviations each family's README section lists (angles
+`project` (the default) is this project's behaviour: the deviations docs/reproduce.md lists per family (angles
 through cos/sin instead of raw values that jump at ±π, guards against zero-length vectors, causal agent sets, ...)
 are there because they make a model invariant or causal. `official` turns every one of them off at once, so that a
 user can reproduce a paper's numbers, load the official checkpoints (their parameter shapes then equal the

@@ -1,5 +1,5 @@
 """The two ways SmartPretrain's losses are weighted: as the paper writes them, and as the released code computes
-them. `sp-train pretrain --ssl-variant paper|released`; README's figures say which one the benchmark favours.
+them. `sp-train pretrain --ssl-variant paper|released`; docs/figures.md says which one the benchmark favours.
 
 paper (the paper's Eq. 1 and §3.2.2; ICLR 2025):
 - TCL: for agent i, positive = its momentum embedding of window t'; negatives in the denominator = the other
@@ -38,7 +38,7 @@ SSL_VARIANTS: dict[str, SSLVariant] = {
     "released": SSLVariant("released", intra_negatives="momentum", tcl_scale_2tau=True, recon_loss="smooth_l1_sum",
                            momentum_dropout=True),
 }
-# The default is the one bench/pretrain_effect.py favours on the generated benchmark (README, figures).
+# The default is the one bench/pretrain_effect.py favours on the generated benchmark (docs/figures.md).
 DEFAULT_SSL_VARIANT = "released"
 
 

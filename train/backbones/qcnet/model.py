@@ -8,8 +8,8 @@ checkpoints' names). __init__.py registers the presets and recipes.
 What each contract method is here:
 - `encode` = the agent encoder's state at the current step [N, D]: what fine-tuning transfers
   (`encoder_state_dict`: map encoder + agent encoder).
-- `ssl_embedding`, chosen by `ssl_embedding`: "agent" (default: bench/pretrain_effect.py favours it, README
-  figures) = `encode`; "decoder" (the released SmartPretrain's) = the SSL decoder's query after each of the R
+- `ssl_embedding`, chosen by `ssl_embedding`: "agent" (default: bench/pretrain_effect.py favours it: docs/figures.md)
+  = `encode`; "decoder" (the released SmartPretrain's) = the SSL decoder's query after each of the R
   recurrent steps, concatenated [N, R·D]. With "decoder",
   `ssl_state_dict` is encoder + SSL decoder. The SSL decoder is trained by SmartPretrain only: its parameters are
   created frozen (requires_grad False) so that fine-tuning, which never runs it, neither updates it nor leaves DDP
@@ -20,7 +20,7 @@ What each contract method is here:
 Recurrent steps split the future into R chunks of ceil(F/R) steps (the last cut): F = 60 gives the official 3 × 20,
 and F = 30 (AV1) or 80 (WOMD) work with the same R. `num_t2m_steps` is capped at the history length.
 
-`parity` (../parity.py): "project" (default) = this project's deviations (README "Where this differs"): angles
+`parity` (../parity.py): "project" (default) = this project's deviations (docs/reproduce.md lists them): angles
 through the circle's own Fourier basis (`periodic_angles`), a 1 mm guard on vector angles. "official" turns them
 all off: raw-angle Fourier features with the official learnt frequencies and no ±π snap, the official
 atan2(c × v, c · v) angle, and the official vocabularies (vocabulary.py), so that `qcnet` has the official
