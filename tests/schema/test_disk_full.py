@@ -8,7 +8,6 @@ namespace) where the machine allows one, and always with ENOSPC injected at the 
 from __future__ import annotations
 
 import contextlib
-import errno
 import os
 import re
 import shutil
@@ -19,6 +18,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+from full_disk import FullDisk
 from smartpretrain.schema import setio
 from smartpretrain.schema.serve import make_server
 from synthetic_shards import write_synthetic_set
@@ -40,26 +40,6 @@ def served(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("disk-full-src")
     write_synthetic_set(root / "a", 12, 2)
     return root
-
-
-class FullDisk:
-    """A file opened for writing on a disk with no room: every write fails with ENOSPC, as write(2) would (and,
-    like write(2)'s, the error names no file)."""
-
-    def __init__(self, handle) -> None:
-        self.handle = handle
-
-    def write(self, data: bytes) -> int:
-        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
-
-    def __getattr__(self, name: str):
-        return getattr(self.handle, name)
-
-    def __enter__(self) -> FullDisk:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.handle.close()
 
 
 @pytest.fixture

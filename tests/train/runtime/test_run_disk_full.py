@@ -5,7 +5,6 @@ resumed. With ENOSPC injected at the write, and on a real small tmpfs where the 
 
 from __future__ import annotations
 
-import errno
 import os
 import re
 import subprocess
@@ -13,6 +12,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from full_disk import FullDisk
 from smartpretrain.schema import setio
 from smartpretrain.train.backbones import register
 from smartpretrain.train.cli import app
@@ -32,25 +32,6 @@ def tiny_args(shards: Path, out: Path, *more: str) -> list[str | Path]:
     return ["pretrain", "--shards", shards, "--out", out, "--model", "tiny10", "--batch-size", "2", "--max-steps",
             "4", "--workers", "0", "--device", "cpu", "--seed", "5", "--checkpoint-every", "2", "--no-progress",
             "--no-tensorboard", *more]
-
-
-class FullDisk:
-    """A file opened for writing on a disk with no room: every write fails with ENOSPC, naming no file (write(2))."""
-
-    def __init__(self, handle) -> None:
-        self.handle = handle
-
-    def write(self, data: bytes) -> int:
-        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
-
-    def __getattr__(self, name: str):
-        return getattr(self.handle, name)
-
-    def __enter__(self) -> FullDisk:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.handle.close()
 
 
 def test_a_full_disk_at_a_checkpoint_is_one_line_and_leaves_no_temporary_file(run_shards: Path, tmp_path: Path,
