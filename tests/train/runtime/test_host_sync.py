@@ -149,5 +149,5 @@ def test_hivt_steps_read_back_one_edge_count_per_radius_graph(command: str, run_
     assert steps == 3
     assert not _own(calls), f"host reads in the step: {dict(_own(calls))}"
     backbone = {k: v for k, v in calls.items() if k[0].startswith("backbones/")}
-    # agent-agent, agent-lane and the global graph: three radius queries per encode, one nonzero each (in `_radius`)
-    assert backbone == {("backbones/layers/graph.py:_radius", "nonzero"): 3 * encodes * steps}, backbone
+    # agent-agent, agent-lane and the global graph: three radius queries per encode, one nonzero each
+    assert backbone == {("backbones/layers/graph.py:radius", "nonzero"): 3 * encodes * steps}, backbone

@@ -11,10 +11,15 @@ Edge convention everywhere: `edge_index[0]` = source j (sends the message), `edg
 
 from __future__ import annotations
 
+import functools
+from collections.abc import Callable
+from typing import Any, TypeVar
+
 import torch
 from smartpretrain.train.runtime.precision import full_precision
 
 _CHUNK_ELEMENTS = 1 << 24
+T = TypeVar("T")
 
 
 def _dense_layout(batch: torch.Tensor, num_groups: int, max_size: int | None) -> tuple[torch.Tensor, int]:
@@ -31,6 +36,25 @@ def _dense_layout(batch: torch.Tensor, num_groups: int, max_size: int | None) ->
     return rank, max_size
 
 
+def _eager_under_compile(function: Callable[..., T]) -> Callable[..., T]:
+    """`function`, run eagerly outside torch.compile's graphs when traced (data-dependent: here the edge count sizes
+    the result, a graph break either way). The excluded copy is made on the first traced call, not at import:
+    `torch.compiler.disable` imports torch._dynamo, ~1.5 s that every process importing a backbone paid, compiled
+    or not."""
+    excluded: list[Callable[..., T]] = []
+
+    @functools.wraps(function)
+    def run(*args: Any, **kwargs: Any) -> T:
+        if not torch.compiler.is_compiling():
+            return function(*args, **kwargs)
+        if not excluded:
+            excluded.append(torch.compiler.disable(function))
+        return excluded[0](*args, **kwargs)
+
+    return run
+
+
+@_eager_under_compile
 def radius(
     src_pos: torch.Tensor,
     dst_pos: torch.Tensor,
@@ -56,43 +80,6 @@ def radius(
     bounds are enough: a collate knows them on the host). Masked nodes are masked in the blocks rather than
     selected out, which would be a host read each.
     """
-    if torch.compiler.is_compiling():  # traced by torch.compile: run it eagerly, outside the graph
-        return _radius_outside_graph()(src_pos, dst_pos, r, src_batch, dst_batch, src_mask=src_mask,
-                                       dst_mask=dst_mask, num_groups=num_groups, src_max_size=src_max_size,
-                                       dst_max_size=dst_max_size, exclude_self=exclude_self)
-    return _radius(src_pos, dst_pos, r, src_batch, dst_batch, src_mask=src_mask, dst_mask=dst_mask,
-                   num_groups=num_groups, src_max_size=src_max_size, dst_max_size=dst_max_size,
-                   exclude_self=exclude_self)
-
-
-_RADIUS_OUTSIDE_GRAPH = None
-
-
-def _radius_outside_graph():
-    """`_radius` excluded from torch.compile's graphs (data-dependent: the edge count sizes the result, a graph
-    break either way). Made on first use, not at import: `torch.compiler.disable` imports torch._dynamo, ~1.7 s
-    that every process importing a backbone paid, compiled or not."""
-    global _RADIUS_OUTSIDE_GRAPH
-    if _RADIUS_OUTSIDE_GRAPH is None:
-        _RADIUS_OUTSIDE_GRAPH = torch.compiler.disable(_radius)
-    return _RADIUS_OUTSIDE_GRAPH
-
-
-def _radius(
-    src_pos: torch.Tensor,
-    dst_pos: torch.Tensor,
-    r: float,
-    src_batch: torch.Tensor | None = None,
-    dst_batch: torch.Tensor | None = None,
-    *,
-    src_mask: torch.Tensor | None = None,
-    dst_mask: torch.Tensor | None = None,
-    num_groups: int | None = None,
-    src_max_size: int | None = None,
-    dst_max_size: int | None = None,
-    exclude_self: bool = False,
-) -> torch.Tensor:
-    """The body of `radius` (its docstring says what it returns)."""
     device = src_pos.device
     if src_batch is None:
         src_batch = torch.zeros(src_pos.shape[0], dtype=torch.long, device=device)
