@@ -9,9 +9,13 @@ missing. What it guarantees:
 - Verified: a file enters the cache only when its size and sha256 match the manifest's (records: the manifest's
   `index_sha256`), hashed piece by piece as it is downloaded and written (one pass; nothing held whole). The
   reader still checks what it decodes, as for a local file, except in the process that just wrote the entry and
-  while the entry keeps the identity it had then (`verified_identity`: it was checked whole on the way in).
+  while the entry keeps the identity it had then (`read_identity`: it was checked whole on the way in).
 - Atomic: written under a temp name, fsynced once, renamed, the folder fsynced once; a crash leaves a temp file
   that the next eviction removes, never an entry that looks complete.
+- Usable before durable: the process that fetched a file reads it from its temp file at once, while a thread of its
+  own fsyncs and renames it (the fsync's wait for the disk was on the reader's path: docs/figures.md). Other
+  processes see the entry only after the rename, so the crash guarantee is unchanged; they wait for it as for any
+  fetch, since the exclusive lock is held until the rename.
 - Shared: each entry has a lock file (`flock`). A fetch holds it exclusively, so ranks and DataLoader workers of one
   machine that want the same shard fetch it once: the others wait and then read the copy (a fetcher takes the lock
   without waiting and retries: waiting for it would also wait for every reader's lease). A reader holds it shared
@@ -31,14 +35,17 @@ import hashlib
 import mmap
 import os
 import re
+import threading
 import time
 import uuid
+import warnings
 import weakref
 from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, BinaryIO
 
 from smartpretrain.schema.storage.base import RemoteError, Sink, Storage
+from smartpretrain.schema.storage.lease import Lease, Settling
 
 if TYPE_CHECKING:
     from smartpretrain.schema.shardset import ShardSet
@@ -69,39 +76,16 @@ def parse_size(size: int | str | None) -> int | None:
     return int(float(match.group(1)) * _UNITS[match.group(2)])
 
 
-class Lease:
-    """A cached file open for reading, its entry's lock held shared until `close` (eviction skips it)."""
+_LIVE: weakref.WeakSet[ShardCache] = weakref.WeakSet()  # every ShardCache of this process, for the fork hook
 
-    def __init__(self, path: Path, data_fd: int, lock_fd: int | None) -> None:
-        self.path, self._data_fd, self._lock_fd = path, data_fd, lock_fd
 
-    def size(self) -> int:
-        return os.fstat(self._data_fd).st_size
+def _after_fork_in_child() -> None:
+    for cache in list(_LIVE):
+        cache._fresh_state()
 
-    def read(self, mapped: bool = False) -> bytes | mmap.mmap:
-        """The whole file: a read-only memory map (the lease then ends with the map) or bytes (it ends now)."""
-        size = self.size()
-        if mapped and size > 0:
-            data = mmap.mmap(self._data_fd, 0, access=mmap.ACCESS_READ)
-            weakref.finalize(data, self.close)
-            return data
-        try:
-            return os.pread(self._data_fd, size, 0)
-        finally:
-            self.close()
 
-    def read_range(self, offset: int, size: int) -> bytes:
-        try:
-            return os.pread(self._data_fd, size, offset)
-        finally:
-            self.close()
-
-    def close(self) -> None:
-        for fd in (self._data_fd, self._lock_fd):
-            if fd is not None and fd >= 0:
-                with contextlib.suppress(OSError):
-                    os.close(fd)
-        self._data_fd = self._lock_fd = -1
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_after_fork_in_child)
 
 
 class ShardCache:
@@ -119,7 +103,25 @@ class ShardCache:
             raise CacheError(f"cache folder {self.folder}: {exc.strerror or exc}") from exc
         if not os.access(self.folder / "objects", os.W_OK):
             raise CacheError(f"cache folder {self.folder}: not writable")
-        self._inserted: dict[str, tuple[int, ...]] = {}  # entries this process wrote: verified_identity
+        self._inserted: dict[str, tuple[int, ...]] = {}  # entries this process wrote, as renamed: read_identity
+        self._fresh_state()
+        _LIVE.add(self)
+
+    def _fresh_state(self) -> None:
+        """What only this process's threads share. A forked child (a DataLoader worker) starts with it empty and
+        its lock free: a lock held by a parent's thread at the fork would stay held in the child for ever."""
+        self._settling: dict[str, tuple[int, ...]] = {}  # entries not renamed yet, as their temp file is
+        self._guard = threading.Lock()  # a rename and its record change together (read_identity)
+        self._settlers: set[threading.Thread] = set()
+
+    def __getstate__(self) -> dict:
+        """Pickled for a spawned DataLoader worker: what it wrote is the other process's (nothing to trust)."""
+        return {"folder": self.folder, "limit": self.limit}
+
+    def __setstate__(self, state: dict) -> None:
+        self.folder, self.limit, self._inserted = state["folder"], state["limit"], {}
+        self._fresh_state()
+        _LIVE.add(self)
 
     def path(self, sha256: str) -> Path:
         return self.folder / "objects" / sha256[:2] / sha256
@@ -153,23 +155,32 @@ class ShardCache:
                 if found is not None:  # fetched by another process meanwhile
                     os.close(found)
                     continue
-                self._insert(location, path, sha256, size, fetch)
-                self.evict(keep=sha256)
+                return self._insert(location, path, sha256, size, fetch, lock)
         except BaseException:
             if lock is not None:
                 os.close(lock)
             raise
 
-    def verified_identity(self, sha256: str) -> tuple[int, ...] | None:
-        """(device, inode, size, mtime ns, ctime ns) of entry `sha256` as this process wrote it, its bytes checked
-        whole on the way in; None when this process did not write it. While the entry keeps that identity its
-        bytes are the checked ones (train/data/verified.py: its members need no check of their own)."""
-        return self._inserted.get(sha256)
+    def read_identity(self, sha256: str) -> tuple[tuple[int, ...] | None, bool]:
+        """(the identity of the file entry `sha256` is read from now: device, inode, size, mtime ns, ctime ns; None
+        when there is none), and whether its bytes were checked whole by this process: it wrote the entry and the
+        entry still has the identity it had then (hashed piece by piece on the way in). An entry still settling is
+        read from its temp file, whose identity this is; the rename gives it a new ctime, hence a new identity.
+        While the file keeps an identity its bytes are the same (train/data/verified.py records members by it)."""
+        with self._guard:
+            if sha256 in self._settling:
+                return self._settling[sha256], True
+            try:
+                after = _identity(os.stat(self.path(sha256)))
+            except OSError:
+                return None, False
+            return after, self._inserted.get(sha256) == after
 
-    def _insert(self, location: str, path: Path, sha256: str, size: int | None, fetch: Callable[[Sink], None]
-                ) -> None:
-        """Fetch into a temp file, hashing each piece as it is written (one pass, nothing held whole); check size
-        and sha256; fsync the file once, rename it into place, fsync the folder once."""
+    def _insert(self, location: str, path: Path, sha256: str, size: int | None, fetch: Callable[[Sink], None],
+                lock: int | None) -> Lease:
+        """Fetch into a temp file, hashing each piece as it is written (one pass, nothing held whole), and check size
+        and sha256; then a lease on the temp file, while a thread makes it durable (`_settle`). `lock`: the entry's
+        lock, held exclusively; the lease and the thread share it from here on."""
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}")
         try:
@@ -182,18 +193,67 @@ class ShardCache:
                 if digest != sha256:
                     raise CacheError(f"{location}: sha256 {digest} does not match the manifest's {sha256} "
                                      "(not cached)")
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, path)
-            _fsync_folder(path.parent)
-            self._inserted[sha256] = _identity(os.stat(path))
-        except RemoteError:
-            raise
-        except OSError as exc:
-            raise CacheError(f"{location}: cannot write the cache copy {path}: {exc.strerror or exc}") from exc
-        finally:
+            data_fd = os.open(tmp, os.O_RDONLY)
+        except BaseException as exc:
             with contextlib.suppress(FileNotFoundError):
                 tmp.unlink()
+            if isinstance(exc, OSError) and not isinstance(exc, RemoteError):
+                raise CacheError(f"{location}: cannot write the cache copy {path}: {exc.strerror or exc}") from exc
+            raise
+        with self._guard:
+            self._settling[sha256] = _identity(os.fstat(data_fd))
+        settling = Settling(lock)
+        # Not a daemon: the interpreter (a DataLoader worker's too) waits for it at exit, so an entry fetched at
+        # the very end is kept; a kill leaves the temp file, removed by a later eviction.
+        settler = threading.Thread(target=self._settle, args=(location, tmp, path, sha256, settling),
+                                   name="shard-cache-settle")
+        with self._guard:
+            self._settlers.add(settler)
+        try:
+            settler.start()
+        except RuntimeError:  # no thread to spare: settle before reading
+            self._settle(location, tmp, path, sha256, settling)
+        return Lease(tmp, data_fd, lock, settling)
+
+    def _settle(self, location: str, tmp: Path, path: Path, sha256: str, settling: Settling) -> None:
+        """fsync the temp file once, rename it into place, fsync the folder once, evict over the limit; then let
+        other processes read the entry (the lock held shared until the lease ends). A failure only costs the entry:
+        the lease still reads the checked bytes."""
+        try:
+            fd = os.open(tmp, os.O_RDONLY)
+            try:
+                os.fsync(fd)
+            finally:
+                os.close(fd)
+            with self._guard:
+                os.replace(tmp, path)
+                self._inserted[sha256] = _identity(os.stat(path))
+                del self._settling[sha256]
+            _fsync_folder(path.parent)
+            self.evict(keep=sha256)
+            _flock(settling.lock_fd, "shared")
+        except OSError as exc:
+            with self._guard:
+                self._settling.pop(sha256, None)
+            with contextlib.suppress(FileNotFoundError):
+                tmp.unlink()
+            warnings.warn(f"{location}: not cached, the copy {path} could not be made durable: "
+                          f"{exc.strerror or exc}", RuntimeWarning, stacklevel=1)
+        finally:
+            settling.release()
+            with self._guard:
+                self._settlers.discard(threading.current_thread())
+
+    def wait(self) -> None:
+        """Return once every entry this process fetched is durable and in place (or given up): before counting
+        what the cache holds, or before the machine may go down."""
+        while True:
+            with self._guard:
+                pending = [t for t in self._settlers if t.is_alive()]
+            if not pending:
+                return
+            for thread in pending:
+                thread.join()
 
     def entries(self) -> list[tuple[float, int, Path]]:
         """(last use, bytes, path) of every cached file; the last use is its lock file's mtime (set at each hit)."""
@@ -345,6 +405,12 @@ class CachedStorage(Storage):
         lease = self._lease(location)
         return self.inner.read_range(location, offset, size) if lease is None else lease.read_range(offset, size)
 
+    def fill(self, location: str) -> None:
+        """Fetch `location` into the cache unless it is there, reading nothing (train/data/cache_fill.py)."""
+        lease = self._lease(location)
+        if lease is not None:
+            lease.close()
+
     def find_manifests(self, spec: str) -> list[str]:
         return self.inner.find_manifests(spec)
 
@@ -377,3 +443,11 @@ def cached(shard_set: ShardSet, cache: ShardCache | None) -> ShardSet:
         if entry.get("index") and entry.get("index_sha256"):
             files[shard_set.where(entry["index"])] = (str(entry["index_sha256"]), None)
     return dataclasses.replace(shard_set, storage=CachedStorage(shard_set.storage, cache, files))
+
+
+def settle(shard_sets: list[ShardSet]) -> None:
+    """Wait until every entry that the caches of `shard_sets` fetched in this process is durable and in place: a
+    reader calls it when it stops, so that what an epoch fetched is in the cache once the epoch is over."""
+    for cache in {id(s.storage.cache): s.storage.cache for s in shard_sets if isinstance(s.storage, CachedStorage)
+                  }.values():
+        cache.wait()

@@ -18,6 +18,7 @@ from typing import TypeVar
 from smartpretrain.schema.catalog import INDEX_NAME
 from smartpretrain.schema.manifest import MANIFEST_NAME
 from smartpretrain.schema.storage.base import RemoteError, RemoteFileNotFound, Sink, Storage
+from smartpretrain.schema.storage.http_body import stream_body
 from smartpretrain.schema.storage.retry import (
     DEFAULT_READ_TIMEOUT_S,
     FIRST_BACKOFF_S,
@@ -34,7 +35,7 @@ GONE = (404, 410)  # statuses that say the file is not there
 NO_INDEX = (*GONE, 401, 403)
 TRANSIENT = (OSError, http.client.HTTPException)  # what the network does; RemoteError (also an OSError) is not
 _CONTENT_RANGE = re.compile(r"^bytes (\d+)-(\d+)/")
-STREAM_PIECE = 1 << 20  # bytes read (and hashed, and written) at a time by read_into
+STREAM_PIECE = 8 << 20  # bytes read (and hashed, and written) at a time by read_into: few GIL waits
 T = TypeVar("T")
 
 
@@ -82,16 +83,11 @@ class HttpStorage(Storage):
 
     def read_into(self, location: str, sink: Sink) -> None:
         """The body streamed into `sink` in STREAM_PIECE pieces (one buffer, reused): a 33 MB shard is checked and
-        written as it arrives, never held whole. A body cut short is retried like `read`'s, from its first byte."""
+        written as it arrives, never held whole, in few pieces (http_body.py). A body cut short is retried like
+        `read`'s, from its first byte."""
 
         def consume(response: http.client.HTTPResponse, status: int, content_range: str) -> None:
-            buffer = memoryview(bytearray(STREAM_PIECE))
-            received = 0
-            while n := response.readinto(buffer):
-                sink.write(buffer[:n])
-                received += n
-            if response.length:  # bytes of the Content-Length still missing: http.client's readinto does not raise
-                raise http.client.IncompleteRead(_Received(received), response.length)
+            stream_body(response, sink, STREAM_PIECE, self.timeout, plain=location.startswith("http://"))
 
         self._request(location, None, None, consume, sink.restart)
 
@@ -137,16 +133,6 @@ class HttpStorage(Storage):
                 raise RemoteError(f"{url}: not a URL this reader can fetch ({exc})") from exc
 
         return with_retries(url, attempt, self.policy, TRANSIENT, lambda exc: describe_http_error(exc, self.timeout))
-
-
-class _Received:
-    """The length of a body received so far, where http.client.IncompleteRead wants the partial body itself."""
-
-    def __init__(self, count: int) -> None:
-        self.count = count
-
-    def __len__(self) -> int:
-        return self.count
 
 
 def describe_http_error(exc: BaseException, timeout: float) -> str:

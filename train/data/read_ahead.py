@@ -22,6 +22,7 @@ from concurrent.futures import Future, ThreadPoolExecutor
 from typing import Any
 
 import numpy as np
+from smartpretrain.train.data.cache_fill import CacheFill
 
 
 class ReadAhead:
@@ -33,17 +34,19 @@ class ReadAhead:
     """
 
     def __init__(self, load_now: Callable[[int], Any], check: Callable[[int, Any, threading.Event], None],
-                 shard_ids: np.ndarray) -> None:
+                 shard_ids: np.ndarray, fill: CacheFill | None = None) -> None:
         _, first = np.unique(shard_ids, return_index=True)
         self._order = shard_ids[np.sort(first)].tolist()
         self._next = {shard: self._order[i + 1] for i, shard in enumerate(self._order[:-1])}
-        self._read, self._check = load_now, check
+        self._read, self._check, self._fill = load_now, check, fill
         self._stop = threading.Event()
         self._pool: ThreadPoolExecutor | None = None
         self._pending: dict[int, Future] = {}
         self._requested: set[int] = set()  # each shard is read ahead at most once (a reload after eviction is not)
 
     def load(self, shard_id: int) -> Any:
+        if self._fill is not None:
+            self._fill.reached(shard_id)
         future = self._pending.pop(shard_id, None)
         upcoming = self._next.get(shard_id)
         if upcoming is not None and upcoming not in self._requested:
@@ -62,6 +65,8 @@ class ReadAhead:
     def close(self) -> None:
         """Stop the check at the next member and wait for the thread (a read in progress ends first)."""
         self._stop.set()
+        if self._fill is not None:
+            self._fill.close()
         if self._pool is not None:
             self._pool.shutdown(wait=True, cancel_futures=True)
             self._pool = None

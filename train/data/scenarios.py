@@ -34,9 +34,10 @@ from smartpretrain.schema.scenario import Scenario
 from smartpretrain.schema.shardfile import ShardError
 from smartpretrain.schema.shardset import LoadedShard
 from smartpretrain.schema.storage import is_url
-from smartpretrain.schema.storage.cache import ShardCache, cached
+from smartpretrain.schema.storage.cache import ShardCache, cached, settle
 from smartpretrain.schema.versioning import SchemaVersionError
 from smartpretrain.train.data import worker_transport
+from smartpretrain.train.data.cache_fill import cache_fill
 from smartpretrain.train.data.read_ahead import ReadAhead
 from smartpretrain.train.data.sample_split import consumer_positions
 from smartpretrain.train.data.verified import VerifiedMembers, file_identity, first_positions, local_file, read_tag
@@ -113,6 +114,10 @@ class ScenarioDataset(IterableDataset):
             worker_transport.install()  # scenarios to the main process through shared memory, not the pipe
         shard_ids, members = self.positions(worker, num_workers)
         spans = self._spans(shard_ids, members)
+        # Writable arrays are what the caller gets. A worker's scenario reaches it as a copy (shared memory or
+        # pickle: owned, writable), so a worker decodes read-only views, one copy fewer, unless a transform of
+        # the caller's may write to them first.
+        writable = info is None or self.transform is not None
         mine: dict[int, list[int]] = {}
         for shard_id, member in zip(shard_ids.tolist(), members.tolist()):
             mine.setdefault(shard_id, []).append(member)
@@ -124,7 +129,7 @@ class ScenarioDataset(IterableDataset):
         read_ahead = ReadAhead(lambda shard_id: self._load(shard_id, *spans[shard_id]),
                                lambda shard_id, result, stop: self._check_ahead(shard_id, result, spans[shard_id],
                                                                                 mine[shard_id], stop),
-                               shard_ids if ahead else shard_ids[:0])
+                               shard_ids if ahead else shard_ids[:0], cache_fill(self.sets, self._shards, shard_ids))
         try:
             for shard_id, member in zip(shard_ids.tolist(), members.tolist()):
                 first, stop = spans[shard_id]
@@ -138,7 +143,7 @@ class ScenarioDataset(IterableDataset):
                     continue
                 try:
                     blob = self._verified.blob(loaded, self._first[shard_id] + member, member - first, tag)
-                    scenario = decode(blob, writable=True)
+                    scenario = decode(blob, writable=writable)
                 except (DecodeError, SchemaVersionError) as exc:
                     error = ShardError(f"{loaded.where}: sample {loaded.members[member - first][0]}: {exc}")
                     if not self.skip_corrupt:
@@ -148,6 +153,7 @@ class ScenarioDataset(IterableDataset):
                 yield scenario if self.transform is None else self.transform(scenario)
         finally:
             read_ahead.close()
+            settle(self.sets)
 
     @staticmethod
     def _spans(shard_ids: np.ndarray, members: np.ndarray) -> dict[int, tuple[int, int]]:

@@ -57,9 +57,10 @@ from smartpretrain.schema.scenario import Scenario
 from smartpretrain.schema.shardfile import ShardError
 from smartpretrain.schema.shardset import LoadedShard, ShardSet
 from smartpretrain.schema.storage import is_url
-from smartpretrain.schema.storage.cache import ShardCache, cached
+from smartpretrain.schema.storage.cache import ShardCache, cached, settle
 from smartpretrain.schema.versioning import SchemaVersionError
 from smartpretrain.train.data import worker_transport
+from smartpretrain.train.data.cache_fill import cache_fill
 from smartpretrain.train.data.plan import (
     consumed_intervals,
     epoch_order,
@@ -288,7 +289,8 @@ class ShardStream(IterableDataset):
         # workers use the cores and a thread per worker only contended with them (bench/stream_peers.py).
         ahead = num_workers <= 1 or any(is_url(shard_set.root) for shard_set in self.sets)
         read_ahead = ReadAhead(self._load, lambda shard_id, result, stop: self._check_ahead(
-            shard_id, result, needed[shard_id], stop), shard_ids if ahead else shard_ids[:0])
+            shard_id, result, needed[shard_id], stop), shard_ids if ahead else shard_ids[:0],
+            cache_fill(self.sets, self._shard_of, shard_ids))
         try:
             for shard_id, member in zip(shard_ids.tolist(), member_ids.tolist()):
                 if shard_id not in cache:
@@ -321,6 +323,7 @@ class ShardStream(IterableDataset):
                 yield scenario
         finally:
             read_ahead.close()
+            settle(self.sets)
 
     def _load(self, shard_id: int) -> tuple[LoadedShard | None, int]:
         """(the shard ready to decode, the identity tag of its file: verified.py). ShardSet.load checks its members

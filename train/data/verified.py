@@ -63,17 +63,16 @@ def read_tag(shard_set: ShardSet, shard: int, path: str | None, before: tuple[in
     """(the identity tag of the file shard `shard` was just read from, whether its bytes were checked whole when
     that file was written). `before`: the file's identity before the read.
 
-    A cache entry is content-addressed and written only by the cache, whole (a rename), so what its path names
-    after the read is the file that was mapped (or a later copy of the same checked bytes): its identity then is
-    the tag, even when the entry appeared during the read (fetched by this process or another worker). It counts
-    as checked whole when this process wrote it and it still has the identity it had then
-    (ShardCache.verified_identity: hashed piece by piece on the way in)."""
-    after = file_identity(path)
+    A cache entry is content-addressed and written only by the cache, whole (a rename), so the file it is read from
+    now is the file that was mapped (or a later copy of the same checked bytes): its identity then is the tag, even
+    when the entry appeared during the read (fetched by this process or another worker). That file is the entry's
+    temp file while the process that fetched it is still making it durable (ShardCache.read_identity)."""
     storage = shard_set.storage
-    if isinstance(storage, CachedStorage) and after is not None:
-        written = storage.cache.verified_identity(str(shard_set.entries[shard]["sha256"]))
-        return identity_tag(after, after), written == after
-    return identity_tag(before, after), False
+    if isinstance(storage, CachedStorage):
+        now, checked_whole = storage.cache.read_identity(str(shard_set.entries[shard]["sha256"]))
+        if now is not None:
+            return identity_tag(now, now), checked_whole
+    return identity_tag(before, file_identity(path)), False
 
 
 def first_positions(counts: list[int]) -> list[int]:

@@ -2,7 +2,8 @@
 `sp-shards serve` does, except that the first GETs of chosen files meet a planned fault.
 
 Faults: `truncate` (Content-Length says all, half is sent, then the connection closes), `stall` (the headers, then
-silence until the test ends), `reset` (the connection is reset before any answer), `503` (Service Unavailable).
+silence until the test ends), `stall-half` (the headers and half the body, then silence), `reset` (the connection
+is reset before any answer), `503` (Service Unavailable).
 """
 
 from __future__ import annotations
@@ -68,6 +69,10 @@ class FaultyHandler(ShardRequestHandler):
         self.end_headers()
         self.wfile.flush()
         if fault == "stall":
+            self.plan.release.wait(60)
+        elif fault == "stall-half":
+            self.wfile.write(data[: len(data) // 2])
+            self.wfile.flush()
             self.plan.release.wait(60)
         else:  # truncate
             self.wfile.write(data[: len(data) // 2])

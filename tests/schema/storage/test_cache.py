@@ -8,6 +8,7 @@ import hashlib
 import json
 import multiprocessing
 import os
+import threading
 import time
 from pathlib import Path
 
@@ -94,7 +95,10 @@ def test_least_recently_used_is_evicted_never_a_file_in_use(served, tmp_path: Pa
     cache = ShardCache(tmp_path / "cache", limit)
     (shard_set,) = ShardSet.resolve(url)
     shard_set = cached(shard_set, cache)
-    inside = lambda: {i for i, e in enumerate(entries) if cache.path(e["sha256"]).exists()}  # noqa: E731
+
+    def inside() -> set[int]:
+        cache.wait()  # the fetches' renames done
+        return {i for i, e in enumerate(entries) if cache.path(e["sha256"]).exists()}
 
     def read(shard: int) -> None:
         bytes(shard_set.read_shard(shard))
@@ -156,7 +160,88 @@ def test_a_fetch_killed_half_way_leaves_no_entry_and_its_temp_is_removed(served,
     (shard_set,) = ShardSet.resolve(url)
     data = bytes(cached(shard_set, cache).read_shard(0))
     assert data == (root / "synthetic" / "train" / entry["path"]).read_bytes()
+    cache.wait()
     assert not list(folder.glob("objects/*/.*.tmp-*"))  # removed by the eviction after the insertion
+
+
+def _blocked_fsync(monkeypatch) -> threading.Event:
+    """os.fsync waits until the returned event is set: a disk slow to make the entry durable."""
+    release, real = threading.Event(), os.fsync
+
+    def fsync(fd: int) -> None:
+        assert release.wait(30), "fsync never released"
+        real(fd)
+
+    monkeypatch.setattr(os, "fsync", fsync)
+    return release
+
+
+def test_the_fetcher_reads_an_entry_before_it_is_durable_and_others_only_after(served, tmp_path: Path,
+                                                                                monkeypatch) -> None:
+    """The fetching process gets its checked bytes while the fsync is still waiting for the disk; no other process
+    can take the entry (its lock is held exclusively, the final name does not exist) until it is durable; then the
+    entry is in place, readable by others while the fetcher still maps it."""
+    import fcntl
+
+    root, url, _, _ = served
+    entry = manifest(root)["shards"][1]
+    expected = (root / "synthetic" / "train" / entry["path"]).read_bytes()
+    release = _blocked_fsync(monkeypatch)
+    cache = ShardCache(tmp_path / "cache")
+    (shard_set,) = ShardSet.resolve(url)
+    data = cached(shard_set, cache).storage.read(url + entry["path"], mapped=True)  # returns with fsync blocked
+    assert bytes(data) == expected
+    assert not cache.path(entry["sha256"]).exists()
+    settling, checked_whole = cache.read_identity(entry["sha256"])
+    assert checked_whole and settling is not None
+    other = os.open(cache.folder / "locks" / f"{entry['sha256']}.lock", os.O_RDWR)  # another reader's lock
+    try:
+        with pytest.raises(BlockingIOError):
+            fcntl.flock(other, fcntl.LOCK_SH | fcntl.LOCK_NB)  # it would wait, as for any fetch in progress
+        release.set()
+        cache.wait()
+        assert cache.path(entry["sha256"]).read_bytes() == expected
+        assert not list(cache.folder.glob("objects/*/.*.tmp-*"))
+        renamed, checked_whole = cache.read_identity(entry["sha256"])
+        assert checked_whole and renamed != settling  # the rename's new ctime: a new identity, still checked
+        fcntl.flock(other, fcntl.LOCK_SH | fcntl.LOCK_NB)  # readable by others now, though still mapped here
+        assert bytes(data[:10]) == expected[:10]
+        with pytest.raises(BlockingIOError):
+            fcntl.flock(other, fcntl.LOCK_EX | fcntl.LOCK_NB)  # but not evictable while mapped
+    finally:
+        os.close(other)
+    del data
+    assert ShardCache(tmp_path / "cache").read_identity(entry["sha256"])[1] is False  # another process's view
+
+
+def test_a_crash_before_the_entry_is_durable_leaves_no_entry(served, tmp_path: Path) -> None:
+    """The fetcher died (SIGKILL) while its fsync waited, its checked bytes possibly read already: no file under the
+    entry's name, and the next fetch replaces it and removes the temp file."""
+    root, url, log, _ = served
+    entry = manifest(root)["shards"][0]
+    expected = (root / "synthetic" / "train" / entry["path"]).read_bytes()
+    folder = tmp_path / "cache"
+    pid = os.fork()
+    if pid == 0:
+        try:
+            os.fsync = lambda fd: os.kill(os.getpid(), 9)  # the crash, at the fsync
+            (shard_set,) = ShardSet.resolve(url)
+            ok = bytes(cached(shard_set, ShardCache(folder)).read_shard(0)) == expected
+            time.sleep(10)  # the settling thread kills this process first
+            os._exit(3 if ok else 4)
+        finally:
+            os._exit(5)
+    _, status = os.waitpid(pid, 0)
+    assert os.WIFSIGNALED(status) and os.WTERMSIG(status) == 9
+    cache = ShardCache(folder)
+    assert not cache.path(entry["sha256"]).exists() and cache.size() == 0
+    assert list(folder.glob("objects/*/.*.tmp-*"))  # the whole, checked temp file, never renamed
+    (shard_set,) = ShardSet.resolve(url)
+    assert bytes(cached(shard_set, cache).read_shard(0)) == expected
+    cache.wait()
+    assert cache.path(entry["sha256"]).read_bytes() == expected
+    assert not list(folder.glob("objects/*/.*.tmp-*"))
+    assert len([r for r in log.shard_requests() if r[0].endswith(".tar")]) == 2  # the dead fetch's and this one
 
 
 def test_a_local_set_is_not_cached_and_an_unusable_folder_is_one_line(served, tmp_path: Path) -> None:
@@ -173,7 +258,6 @@ def test_a_reader_waiting_for_a_fetch_is_not_held_up_by_other_readers_leases(ser
     shared). The other must then read the copy, not wait for an exclusive lock until the first lets go (it may be
     waiting for the second: they deadlocked)."""
     import fcntl
-    import threading
 
     root, url, log, _ = served
     entry = manifest(root)["shards"][0]
@@ -200,3 +284,36 @@ def test_a_reader_waiting_for_a_fetch_is_not_held_up_by_other_readers_leases(ser
         assert got["data"] == data and not fetched
     finally:
         os.close(holder)
+
+
+def test_a_forked_or_pickled_cache_starts_with_its_own_free_lock(served, tmp_path: Path) -> None:
+    """A DataLoader worker forked while one of the parent's threads held the cache's lock (a settling entry being
+    renamed) must not inherit it held, and a spawned one gets the cache pickled: both fetch and read."""
+    import pickle
+
+    root, url, _, _ = served
+    entry = manifest(root)["shards"][3]
+    expected = (root / "synthetic" / "train" / entry["path"]).read_bytes()
+    cache = ShardCache(tmp_path / "cache")
+    (shard_set,) = ShardSet.resolve(url)
+    with cache._guard:  # a parent's thread, in the middle of a rename
+        pid = os.fork()
+        if pid == 0:
+            try:
+                ok = bytes(cached(shard_set, cache).read_shard(3)) == expected
+                cache.wait()
+                os._exit(0 if ok and cache.path(entry["sha256"]).exists() else 1)
+            finally:
+                os._exit(2)
+        deadline = time.monotonic() + 30
+        while (done := os.waitpid(pid, os.WNOHANG)) == (0, 0) and time.monotonic() < deadline:
+            time.sleep(0.05)
+    if done == (0, 0):
+        os.kill(pid, 9)
+        os.waitpid(pid, 0)
+        pytest.fail("the forked child hung on the lock its parent held at the fork")
+    assert os.WIFEXITED(done[1]) and os.WEXITSTATUS(done[1]) == 0
+    copy = pickle.loads(pickle.dumps(cache))
+    assert copy.folder == cache.folder and copy.read_identity(entry["sha256"])[1] is False  # it wrote nothing
+    assert bytes(cached(shard_set, copy).read_shard(2)) == (root / "synthetic" / "train" /
+                                                            manifest(root)["shards"][2]["path"]).read_bytes()

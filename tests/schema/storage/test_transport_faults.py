@@ -123,6 +123,25 @@ def test_a_server_that_stalls_after_its_headers_costs_the_read_timeout_per_try(r
     assert "shard-000002.tar: no data for 0.5 s (read timeout, SP_READ_TIMEOUT_S); try 2" in err  # said while it waits
 
 
+@pytest.mark.parametrize("fault", ["stall", "stall-half"])
+def test_a_download_into_the_cache_that_goes_silent_costs_the_read_timeout_per_try(root, budget, capfd, tmp_path,
+                                                                                   fault):
+    """The cache's downloads read the socket directly, in large pieces (http_body.py): silence before or in the
+    middle of a body must still end each try after the read timeout, be said, and be retried from the first byte."""
+    from smartpretrain.schema.storage.cache import ShardCache, cached
+
+    budget(10, read_timeout_s=0.5)
+    with faulty_server(root, {"a/shard-000002.tar": [fault, fault]}) as (url, plan):
+        (shard_set,) = ShardSet.resolve(url + "a/")
+        through_cache = cached(shard_set, ShardCache(tmp_path / "cache"))
+        outcome, elapsed = run_with_deadline(lambda: bytes(through_cache.read_shard(2)), 20)
+    assert outcome == (root / "a" / "shard-000002.tar").read_bytes(), outcome
+    assert plan.done == [("a/shard-000002.tar", fault)] * 2
+    assert 1.0 <= elapsed < 8, elapsed  # two silences of 0.5 s, then the whole file
+    err = capfd.readouterr().err
+    assert "shard-000002.tar: no data for 0.5 s (read timeout, SP_READ_TIMEOUT_S); try 2" in err
+
+
 def test_the_budget_against_a_dead_server_is_the_configured_one(budget):
     budget(4.5)
     url = dead_url() + "x/manifest.json"
@@ -238,6 +257,7 @@ def test_a_body_cut_on_its_way_into_the_cache_is_fetched_again_from_its_first_by
         through_cache = cached(shard_set, cache)
         assert bytes(through_cache.read_shard(0)) == (root / "a" / "shard-000000.tar").read_bytes()
     assert plan.done == [("a/shard-000000.tar", "truncate")]
+    cache.wait()  # the entry renamed into place
     stored = cache.path(shard_set.entries[0]["sha256"])
     assert stored.read_bytes() == (root / "a" / "shard-000000.tar").read_bytes()
     assert [p.name for p in stored.parent.iterdir()] == [stored.name]  # no temp file left beside it

@@ -118,6 +118,18 @@ def test_arrays_are_writable_and_torch_takes_them_without_warning(sets):
         for batch in DataLoader(ScenarioDataset(str(sets["four"])), batch_size=4, num_workers=2,
                                 collate_fn=collate_scenarios):
             assert batch["position"].shape[0] <= 4
+        # Through DataLoader workers (which decode read-only views: the hand-over copies them), and to a transform
+        # in the worker, which may write in place.
+        for batch in DataLoader(ScenarioDataset(str(sets["four"]), transform=_shift_in_place), batch_size=4,
+                                num_workers=2, collate_fn=list):
+            for scenario in batch:
+                assert all(getattr(scenario, name).flags.writeable for name in ARRAY_FIELDS)
+                torch.from_numpy(scenario.position)
+
+
+def _shift_in_place(scenario):
+    scenario.position[...] += 0.0  # raises on a read-only array
+    return scenario
 
 
 def test_collate_pads_every_array_and_masks_what_is_real(sets):
