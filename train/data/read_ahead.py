@@ -1,13 +1,15 @@
 """Reading the next shard while the current one is decoded, and checking members before the decoder reaches them.
 
-A reader (ShardStream, ScenarioDataset) decodes one shard at a time. Reading the next one (a download, a cache
-fill, a map) and hashing the members it will take from it (verified.py) leave the decoding thread for one
-background thread; hashlib, file reads and socket reads release the GIL, so this overlaps on a second core. A
-shard is handed to the decoder only once its check is over, so no member is hashed by both threads (the first
-shard, read where it is first asked for, is checked by the decoder as it goes: a second thread checking it at the
-same time hashed some members twice and competed with the decoder for the GIL). Nothing here decides what is
-trusted: a member the thread has not recorded is checked by the decoder itself (verified.py), and errors surface
-in `load`, in the caller's thread.
+A reader (ShardStream, ScenarioDataset) decodes one shard at a time. Reading the next one (a download, a cache fill,
+a map) and hashing the members it will take from it (verified.py) leave the decoding thread for one background
+thread; hashlib, file reads and socket reads release the GIL, so this overlaps on a second core. A shard is handed
+to the decoder as soon as it is read, even when its check is not over: the thread checks its members from the last
+one the decoder will take backwards, the decoder checks those not yet recorded as it goes forwards, and each leaves
+a member the other is hashing to it (verified.py), so none is hashed twice. (The decoder once waited for the whole
+check, a visible share of a first local epoch: bench/stream_peers.py. The first shard, read
+where it is first asked for, is checked by the decoder alone: a thread checking it from the front at the same time
+hashed the same members twice.) Nothing here decides what is trusted: a member the thread has not recorded is
+checked by the decoder itself (verified.py), and errors surface in `load`, in the caller's thread.
 
 `close` stops the thread's check between two members and waits for it: no background thread touches a shard's
 memory map once its reader is done (a file rewritten after the loop, while a thread still hashed its map, would be
@@ -28,9 +30,10 @@ from smartpretrain.train.data.cache_fill import CacheFill
 class ReadAhead:
     """Loads shards in the order of their first use, one shard ahead, in a background thread.
 
-    `load(shard)` returns `load_now(shard)`'s result, read ahead in the thread (and handed to `check(shard, result,
-    stop)` there, which checks the members to come until the event `stop` is set) when it was, else read now. It
-    also starts reading the next shard of the first-use order. `shard_ids` empty: no thread at all.
+    `load(shard)` returns `load_now(shard)`'s result, read ahead in the thread when it was (then also handed to
+    `check(shard, result, stop)` there, after the read, which checks the members to come, last first, until the
+    event `stop` is set), else read now. It also starts reading the next shard of the first-use order. `shard_ids`
+    empty: no thread at all.
     """
 
     def __init__(self, load_now: Callable[[int], Any], check: Callable[[int, Any, threading.Event], None],
@@ -53,14 +56,15 @@ class ReadAhead:
             self._requested.add(upcoming)
             if self._pool is None:
                 self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="shard-read-ahead")
-            self._pending[upcoming] = self._pool.submit(self._load_and_check, upcoming)
+            read = self._pool.submit(self._read, upcoming)
+            self._pending[upcoming] = read
+            self._pool.submit(self._check_once_read, upcoming, read)  # one thread: after the read, in order
         return self._read(shard_id) if future is None else future.result()
 
-    def _load_and_check(self, shard_id: int) -> Any:
-        result = self._read(shard_id)
-        if not self._stop.is_set():
-            self._check(shard_id, result, self._stop)
-        return result
+    def _check_once_read(self, shard_id: int, read: Future) -> None:
+        if self._stop.is_set() or read.exception() is not None:  # a failed read is the reader's to report
+            return
+        self._check(shard_id, read.result(), self._stop)
 
     def close(self) -> None:
         """Stop the check at the next member and wait for the thread (a read in progress ends first)."""

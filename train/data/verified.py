@@ -22,6 +22,7 @@ import itertools
 import multiprocessing
 import os
 import threading
+import time
 from typing import Any
 
 from smartpretrain.schema.codec import DecodeError
@@ -30,6 +31,7 @@ from smartpretrain.schema.storage import is_url
 from smartpretrain.schema.storage.cache import CachedStorage
 
 MAX_RECORDED = 50_000_000  # samples over which nothing is recorded (8 bytes each in shared memory)
+CLAIM_WAIT_S = 1.0  # the longest the decoder waits for the read-ahead thread's check of a member
 
 
 def local_file(shard_set: ShardSet, shard: int) -> str | None:
@@ -81,20 +83,31 @@ def first_positions(counts: list[int]) -> list[int]:
 
 
 class VerifiedMembers:
-    """Per global sample position, the tag of the file its member was last checked in (0: never)."""
+    """Per global sample position, the tag of the file its member was last checked in (0: never; minus the tag:
+    being checked now by a thread of the process that reads it, which the other thread then leaves to it)."""
 
     def __init__(self, total: int) -> None:
         self._tags: Any = multiprocessing.RawArray("q", total) if 0 < total <= MAX_RECORDED else None
 
     def blob(self, loaded: LoadedShard, position: int, member: int, tag: int) -> memoryview:
         """Member `member` of `loaded` (global position `position`): checked unless it was checked in this file."""
-        if loaded.digests is None or not tag or self._tags is None:
+        tags = self._tags
+        if loaded.digests is None or not tag or tags is None:
             return loaded.blob(member)
-        if self._tags[position] == tag:
+        if tags[position] == -tag:  # the read-ahead thread is hashing it: its verdict, soon
+            deadline = time.monotonic() + CLAIM_WAIT_S  # (a claim left by a process that died is not waited on)
+            while tags[position] == -tag and time.monotonic() < deadline:
+                time.sleep(0)
+        if tags[position] == tag:
             _, offset, size = loaded.members[member]
             return memoryview(loaded.data)[offset:offset + size]
-        blob = loaded.blob(member)  # DecodeError on a mismatch: not recorded
-        self._tags[position] = tag
+        tags[position] = -tag
+        try:
+            blob = loaded.blob(member)  # DecodeError on a mismatch: not recorded
+        except BaseException:
+            tags[position] = 0
+            raise
+        tags[position] = tag
         return blob
 
     def record_all(self, first_position: int, count: int, tag: int) -> None:
@@ -105,17 +118,25 @@ class VerifiedMembers:
 
     def check_ahead(self, loaded: LoadedShard, first_position: int, members: list[int], tag: int,
                     stop: threading.Event | None = None) -> None:
-        """Check `members` of `loaded` now (a read-ahead thread) and record those that pass; stop early once `stop`
-        is set (its reader is done)."""
-        if loaded.digests is None or not tag or self._tags is None:
+        """Check `members` of `loaded` now (a read-ahead thread), last first, and record those that pass: the
+        decoder takes them in order, checking itself those not recorded yet (read_ahead.py), and each leaves a
+        member the other is hashing to it. Stop early once `stop` is set (its reader is done)."""
+        tags = self._tags
+        if loaded.digests is None or not tag or tags is None:
             return
-        for member in members:
+        for member in reversed(members):
             if stop is not None and stop.is_set():
                 return
             position = first_position + member
-            if self._tags[position] != tag:
-                try:
-                    loaded.blob(member)
-                except DecodeError:
-                    continue
-                self._tags[position] = tag
+            if tags[position] == tag or tags[position] == -tag:
+                continue
+            tags[position] = -tag
+            try:
+                loaded.blob(member)
+            except DecodeError:
+                tags[position] = 0
+                continue
+            except BaseException:
+                tags[position] = 0
+                raise
+            tags[position] = tag
