@@ -65,7 +65,8 @@ def _compress(data: bytes, codec: str, typesize: int) -> bytes:
 
 def _decompress(data: bytes, codec: str, writable: bool = False) -> bytes | bytearray:
     """The raw array bytes; `writable`: a bytearray, so arrays over it can be written (torch takes them without a
-    copy or a warning). blosc2 decompresses straight into one; the other codecs cost one copy."""
+    copy or a warning), at the cost of one copy (a writable decode puts blosc2 arrays straight into numpy's:
+    `_blosc2_into_new_array`)."""
     if codec == "none":
         return bytearray(data) if writable else data
     if codec == "zstd":
@@ -77,6 +78,20 @@ def _decompress(data: bytes, codec: str, writable: bool = False) -> bytes | byte
         return _blosc2_single_threaded().decompress(data, as_bytearray=writable)
     raise DecodeError(f"unknown codec {codec!r}; this reader (schema {SCHEMA_VERSION}) knows {', '.join(CODECS)}: "
                       "data from a newer smartpretrain needs a newer reader")
+
+
+def _blosc2_into_new_array(entry: dict) -> np.ndarray:
+    """A blosc2 array decompressed straight into a new, writable numpy array of its shape: no bytearray made and
+    viewed (a few percent of a writable decode). The chunk's own size must be the array's, as frombuffer checks."""
+    value = np.empty(entry["shape"], dtype=_dtype(entry["dtype"]))
+    data = entry["data"]
+    # The chunk header's nbytes (Blosc2 chunk format, bytes 4-8): a fraction of get_cbuffer_sizes' cost.
+    size = int.from_bytes(data[4:8], "little") if len(data) >= 16 else -1
+    if size != value.nbytes:
+        raise ValueError(f"{size} bytes decompressed for a {value.dtype} array of shape {list(value.shape)}")
+    if size:
+        _blosc2_single_threaded().decompress(data, dst=value)
+    return value
 
 
 def encode(scenario: Scenario, codec: str = DEFAULT_CODEC) -> bytes:
@@ -141,9 +156,12 @@ def decode(data: bytes | memoryview, writable: bool = False) -> Scenario:
             continue
         try:
             array_codec = entry.get("codec", codec)
-            raw = entry["data"] if array_codec == "none" and not writable else \
-                _decompress(entry["data"], array_codec, writable)
-            value = np.frombuffer(raw, dtype=_dtype(entry["dtype"])).reshape(entry["shape"])
+            if writable and array_codec in _BLOSC2_CLEVEL:
+                value = _blosc2_into_new_array(entry)
+            else:
+                raw = entry["data"] if array_codec == "none" and not writable else \
+                    _decompress(entry["data"], array_codec, writable)
+                value = np.frombuffer(raw, dtype=_dtype(entry["dtype"])).reshape(entry["shape"])
             kwargs[name] = value if value.dtype == dtype else value.astype(dtype)
         except DecodeError:
             raise

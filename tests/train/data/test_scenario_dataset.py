@@ -182,3 +182,18 @@ def test_writable_decode_gives_the_same_arrays_for_every_codec(codec):
     for name in ARRAY_FIELDS:
         np.testing.assert_array_equal(getattr(writable, name), getattr(plain, name), err_msg=name)
         assert getattr(writable, name).flags.writeable, (codec, name)
+
+
+@pytest.mark.parametrize("writable", [False, True])
+def test_an_array_whose_shape_does_not_match_its_bytes_is_a_decode_error(writable):
+    """A writable decode puts blosc2 arrays straight into new numpy arrays: a record whose shape promises more
+    bytes than its chunk holds must still be refused, not filled with whatever memory held."""
+    import msgpack
+    from smartpretrain.schema.codec import DecodeError
+
+    envelope = msgpack.unpackb(encode(synthetic_scenario(3), "blosc2-zstd"), raw=False)
+    name, entry = next((name, entry) for name, entry in envelope["arrays"].items()
+                       if entry.get("codec", envelope["codec"]) == "blosc2-zstd")
+    entry["shape"] = [entry["shape"][0] + 5, *entry["shape"][1:]]
+    with pytest.raises(DecodeError, match=f"array '{name}' is corrupt"):
+        decode(msgpack.packb(envelope, use_bin_type=True), writable=writable)
