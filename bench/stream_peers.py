@@ -2,8 +2,8 @@
 arrays: LitData's StreamingDataset over the same msgpack records, mosaicml-streaming's MDS, plain webdataset over
 the same tars. Local files and HTTP (a server in another process), 0 and 2 DataLoader workers, several epochs (over
 HTTP the first epoch is cold, the later ones read each loader's local cache), repeats interleaved. Every loader's
-epoch is first checked against `decode()` of the stored records, field by field. Ratios are each peer's
-scenarios/s over ShardStream's (and ScenarioDataset's) in the same mode of the same run: the target is ≤ 1.0x.
+epoch is first checked against `decode()` of the stored records, field by field. Ratios are ShardStream's (and
+ScenarioDataset's) scenarios/s over the fastest peer's in the same mode of the same run: the target is ≥ 1.0x.
 
 Usage: .venv/bin/python bench/stream_peers.py [--distinct 200] [--scenarios 2000] [--repeats 5] [--epochs 3]
 Data: `sp-convert sample argoverse2` + `sp-convert argoverse2 --tracks all` of --distinct scenes, re-packed as
