@@ -18,6 +18,7 @@ raises or skips it as before.
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import multiprocessing
 import os
@@ -101,13 +102,18 @@ class VerifiedMembers:
         if tags[position] == tag:
             _, offset, size = loaded.members[member]
             return memoryview(loaded.data)[offset:offset + size]
-        tags[position] = -tag
+        return self._claim_and_check(loaded, position, member, tag)
+
+    def _claim_and_check(self, loaded: LoadedShard, position: int, member: int, tag: int) -> memoryview:
+        """Hash member `member` under a claim (minus the tag, so the other thread leaves it alone) and record it;
+        DecodeError on a mismatch, the claim withdrawn (not recorded)."""
+        self._tags[position] = -tag
         try:
-            blob = loaded.blob(member)  # DecodeError on a mismatch: not recorded
+            blob = loaded.blob(member)
         except BaseException:
-            tags[position] = 0
+            self._tags[position] = 0
             raise
-        tags[position] = tag
+        self._tags[position] = tag
         return blob
 
     def record_all(self, first_position: int, count: int, tag: int) -> None:
@@ -130,13 +136,5 @@ class VerifiedMembers:
             position = first_position + member
             if tags[position] == tag or tags[position] == -tag:
                 continue
-            tags[position] = -tag
-            try:
-                loaded.blob(member)
-            except DecodeError:
-                tags[position] = 0
-                continue
-            except BaseException:
-                tags[position] = 0
-                raise
-            tags[position] = tag
+            with contextlib.suppress(DecodeError):  # not recorded: the decoder checks it again and reports it
+                self._claim_and_check(loaded, position, member, tag)
