@@ -19,6 +19,7 @@ from concurrent.futures import ThreadPoolExecutor
 from typing import TYPE_CHECKING
 
 import numpy as np
+from smartpretrain.schema.storage.cache import CachedStorage, parse_size
 
 if TYPE_CHECKING:
     from smartpretrain.schema.shardset import ShardSet
@@ -31,8 +32,6 @@ FILL_THREADS = 4
 def fill_budget(cache_limit: int | None) -> int:
     """Bytes a reader keeps fetched ahead: SP_CACHE_FILL_AHEAD (default 2 GB), at most half the cache's limit, so
     what was fetched ahead is not evicted by what is fetched after it."""
-    from smartpretrain.schema.storage.cache import parse_size
-
     budget = parse_size(os.environ.get(FILL_AHEAD_ENV, "").strip() or DEFAULT_FILL_AHEAD) or 0
     return budget if cache_limit is None else min(budget, cache_limit // 2)
 
@@ -78,8 +77,6 @@ class CacheFill:
 def cache_fill(sets: list[ShardSet], shards: list[tuple[int, int]], shard_ids: np.ndarray) -> CacheFill | None:
     """A CacheFill for the shards of `shard_ids` (a reader's positions, indexing `shards`: (set, shard) pairs)
     that are read through a local cache; None when none is (local sets, no cache) or the budget is 0."""
-    from smartpretrain.schema.storage.cache import CachedStorage
-
     _, first = np.unique(shard_ids, return_index=True)
     order = [int(s) for s in shard_ids[np.sort(first)].tolist()
              if isinstance(sets[shards[int(s)][0]].storage, CachedStorage)]
