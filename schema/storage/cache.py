@@ -216,9 +216,25 @@ class ShardCache:
         return Lease(tmp, data_fd, lock, settling)
 
     def _settle(self, location: str, tmp: Path, path: Path, sha256: str, settling: Settling) -> None:
-        """fsync the temp file once, rename it into place, fsync the folder once, evict over the limit; then let
-        other processes read the entry (the lock held shared until the lease ends). A failure only costs the entry:
-        the lease still reads the checked bytes."""
+        """Make the entry durable and put it in place, evict over the limit; then let other processes read the
+        entry (the lock held shared until the lease ends). A failure only costs the entry: the lease still reads
+        the checked bytes."""
+        try:
+            if self._make_durable(location, tmp, path, sha256):
+                try:  # the entry is in place; what follows only keeps the folder within its limit
+                    self.evict(keep=sha256)
+                    _flock(settling.lock_fd, "shared")
+                except OSError as exc:
+                    warnings.warn(f"cache folder {self.folder}: cannot evict over the limit: {exc.strerror or exc}",
+                                  RuntimeWarning, stacklevel=1)
+        finally:
+            settling.release()
+            with self._guard:
+                self._settlers.discard(threading.current_thread())
+
+    def _make_durable(self, location: str, tmp: Path, path: Path, sha256: str) -> bool:
+        """fsync the temp file once, rename it into place, fsync the folder once; False (the temp file removed, a
+        warning said) when the disk refuses."""
         try:
             fd = os.open(tmp, os.O_RDONLY)
             try:
@@ -229,9 +245,6 @@ class ShardCache:
                 os.replace(tmp, path)
                 self._inserted[sha256] = _identity(os.stat(path))
                 del self._settling[sha256]
-            _fsync_folder(path.parent)
-            self.evict(keep=sha256)
-            _flock(settling.lock_fd, "shared")
         except OSError as exc:
             with self._guard:
                 self._settling.pop(sha256, None)
@@ -239,10 +252,9 @@ class ShardCache:
                 tmp.unlink()
             warnings.warn(f"{location}: not cached, the copy {path} could not be made durable: "
                           f"{exc.strerror or exc}", RuntimeWarning, stacklevel=1)
-        finally:
-            settling.release()
-            with self._guard:
-                self._settlers.discard(threading.current_thread())
+            return False
+        _fsync_folder(path.parent)
+        return True
 
     def wait(self) -> None:
         """Return once every entry this process fetched is durable and in place (or given up): before counting

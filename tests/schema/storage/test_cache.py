@@ -317,3 +317,25 @@ def test_a_forked_or_pickled_cache_starts_with_its_own_free_lock(served, tmp_pat
     assert copy.folder == cache.folder and copy.read_identity(entry["sha256"])[1] is False  # it wrote nothing
     assert bytes(cached(shard_set, copy).read_shard(2)) == (root / "synthetic" / "train" /
                                                             manifest(root)["shards"][2]["path"]).read_bytes()
+
+
+def test_an_entry_the_disk_cannot_make_durable_is_read_but_not_cached(served, tmp_path: Path, monkeypatch) -> None:
+    """fsync fails (EIO) after the bytes were checked: the reader still gets them, a warning names the file, and
+    nothing is left under the entry's name or as a temp file."""
+    import errno
+
+    root, url, _, _ = served
+    entry = manifest(root)["shards"][3]
+
+    def failing_fsync(fd: int) -> None:
+        raise OSError(errno.EIO, os.strerror(errno.EIO))
+
+    monkeypatch.setattr(os, "fsync", failing_fsync)
+    cache = ShardCache(tmp_path / "cache")
+    (shard_set,) = ShardSet.resolve(url)
+    with pytest.warns(RuntimeWarning, match=r"shard-000003.tar: not cached, .* could not be made durable"):
+        data = bytes(cached(shard_set, cache).read_shard(3))
+        cache.wait()
+    assert data == (root / "synthetic" / "train" / entry["path"]).read_bytes()
+    assert not cache.path(entry["sha256"]).exists() and not list(cache.folder.glob("objects/*/.*.tmp-*"))
+    assert cache.read_identity(entry["sha256"]) == (None, False)
